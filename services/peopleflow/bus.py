@@ -1,0 +1,306 @@
+"""The bus: the one module that talks to zenoh.
+
+Key layout (one site = one prefix, so two sites or two test runs never mix):
+
+    pf/<site>/sensor/<id>/scan          scans from a driver or replayer
+    pf/<site>/sensor/<id>/odom          odometry of a mobile sensor
+    pf/<site>/sensor/<id>/foreground    foreground points of each scan
+    pf/<site>/sensor/<id>/background    background model
+    pf/<site>/detections                people of each fused frame
+    pf/<site>/tracks                    confirmed tracks of each fused frame
+    pf/<site>/events/<event>            enter / exit / walk / stop
+    pf/<site>/calibration               poses and clock offsets (time-sync)
+    pf/<site>/status/<service>          heartbeat and counters
+    pf/<site>/flow/<service>            --fast replay acknowledgements
+    pf/<site>/end/<source>              end of a stream
+    pf/<site>/alive/<service>           liveliness token of each running service
+
+zenoh-python calls subscribers on its own threads; `Subscription` hands samples
+to the asyncio loop in batches (one `call_soon_threadsafe` per wake-up, not per
+sample). Publishers choose QoS on purpose: `reliable=True` (replay, recording,
+events) blocks the publisher rather than drop; `reliable=False` (live sensor
+paths) drops the oldest under congestion to keep latency low.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import threading
+from collections import deque
+from collections.abc import AsyncIterator, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from . import messages
+from .config import BusConfig, Site
+
+PREFIX = "pf"
+ENV_ENDPOINT = "PEOPLEFLOW_BUS"  # overrides the site's [bus] endpoint (tests, several runs on one host)
+
+
+def site_prefix(site: str) -> str:
+    return f"{PREFIX}/{site}"
+
+
+class Keys:
+    """Bus keys of one site."""
+
+    def __init__(self, site: str):
+        self.site = site
+        self.root = site_prefix(site)
+
+    def scan(self, sensor: str) -> str:
+        return f"{self.root}/sensor/{sensor}/scan"
+
+    def odom(self, sensor: str) -> str:
+        return f"{self.root}/sensor/{sensor}/odom"
+
+    def foreground(self, sensor: str) -> str:
+        return f"{self.root}/sensor/{sensor}/foreground"
+
+    def background(self, sensor: str) -> str:
+        return f"{self.root}/sensor/{sensor}/background"
+
+    @property
+    def detections(self) -> str:
+        return f"{self.root}/detections"
+
+    @property
+    def tracks(self) -> str:
+        return f"{self.root}/tracks"
+
+    def events(self, event: str = "*") -> str:
+        return f"{self.root}/events/{event}"
+
+    @property
+    def calibration(self) -> str:
+        return f"{self.root}/calibration"
+
+    def status(self, service: str = "*") -> str:
+        return f"{self.root}/status/{service}"
+
+    def flow(self, service: str = "*") -> str:
+        return f"{self.root}/flow/{service}"
+
+    def end(self, source: str = "*") -> str:
+        return f"{self.root}/end/{source}"
+
+    def alive(self, service: str = "*") -> str:
+        return f"{self.root}/alive/{service}"
+
+    @property
+    def everything(self) -> str:
+        return f"{self.root}/**"
+
+
+def endpoint_for(bus: BusConfig) -> str:
+    return os.environ.get(ENV_ENDPOINT) or bus.endpoint
+
+
+def zenoh_config(bus: BusConfig, listen: bool = False) -> zenoh.Config:
+    """The zenoh config for one process: from the site's [bus], never hard-coded elsewhere.
+
+    The supervisor (`listen=True`) listens on the site endpoint; every service
+    connects to it and listens on a free loopback port of its own, so that
+    gossip lets peers reach each other directly.
+    """
+    conf = zenoh.Config.from_file(str(bus.config_file)) if bus.config_file else zenoh.Config()
+    endpoint = endpoint_for(bus)
+    conf.insert_json5("mode", json.dumps(bus.mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps([endpoint, *bus.listen]))
+        conf.insert_json5("connect/endpoints", json.dumps(list(bus.connect)))
+    else:
+        own = list(bus.listen) or (["tcp/127.0.0.1:0"] if bus.mode == "peer" else [])
+        conf.insert_json5("listen/endpoints", json.dumps(own))
+        conf.insert_json5("connect/endpoints", json.dumps([endpoint, *bus.connect]))
+        # Wait for the supervisor's endpoint rather than fail: services may start first.
+        conf.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": -1}))
+        conf.insert_json5("connect/exit_on_failure", json.dumps({"router": False, "peer": False, "client": False}))
+    return conf
+
+
+class Subscription:
+    """Samples of one key expression, delivered to asyncio in arrival order.
+
+    Iterate with `async for key, payload in sub` (payload is bytes), or use
+    `messages()` to get decoded, validated dicts; a message that fails is
+    counted in `bad` and reported through `on_bad`, never raised.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, loop: asyncio.AbstractEventLoop):
+        self.key = key
+        self._loop = loop
+        self._buf: deque[tuple[str, bytes]] = deque()
+        self._event = asyncio.Event()
+        self._pending = False
+        self._closed = False
+        self.received = 0
+        self.bad = 0
+        self._sub = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:  # zenoh thread
+        self._buf.append((str(sample.key_expr), sample.payload.to_bytes()))
+        if not self._pending:
+            self._pending = True
+            try:
+                self._loop.call_soon_threadsafe(self._event.set)
+            except RuntimeError:  # loop closed during shutdown
+                pass
+
+    def pending(self) -> int:
+        return len(self._buf)
+
+    def drain_nowait(self) -> list[tuple[str, bytes]]:
+        out = []
+        while self._buf:
+            out.append(self._buf.popleft())
+        self.received += len(out)
+        return out
+
+    async def batches(self) -> AsyncIterator[list[tuple[str, bytes]]]:
+        while not self._closed:
+            if self._buf:
+                yield self.drain_nowait()
+                continue
+            self._pending = False
+            if self._buf:
+                continue
+            await self._event.wait()
+            self._event.clear()
+
+    async def __aiter__(self) -> AsyncIterator[tuple[str, bytes]]:
+        async for batch in self.batches():
+            for item in batch:
+                yield item
+
+    async def messages(self, on_bad=None) -> AsyncIterator[tuple[str, dict[str, Any]]]:
+        async for key, payload in self:
+            try:
+                yield key, messages.decode(payload)
+            except messages.MessageError as e:
+                self.bad += 1
+                if on_bad:
+                    on_bad(key, e)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._event.set()
+            try:
+                self._sub.undeclare()
+            except zenoh.ZError:
+                pass
+
+
+@dataclass
+class Publisher:
+    key: str
+    _pub: Any
+    check: bool = True
+
+    def put(self, msg: dict[str, Any]) -> None:
+        self._pub.put(messages.encode(msg, check=self.check))
+
+    def put_bytes(self, payload: bytes) -> None:
+        self._pub.put(payload)
+
+
+class Bus:
+    """One zenoh session of one process, with the site's key layout.
+
+    Use as `async with Bus(site, "fusion") as bus:`. Closing undeclares
+    everything and closes the session; it never blocks forever.
+    """
+
+    def __init__(self, site: Site, service: str, listen: bool = False):
+        self.site = site
+        self.service = service
+        self.keys = Keys(site.name)
+        self._listen = listen
+        self.session: zenoh.Session | None = None
+        self._subs: list[Subscription] = []
+        self._token = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    async def __aenter__(self) -> Bus:
+        self.open()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        self.close()
+
+    def open(self) -> Bus:
+        self._loop = asyncio.get_running_loop()
+        self.session = zenoh.open(zenoh_config(self.site.bus, listen=self._listen))
+        return self
+
+    def publisher(self, key: str, reliable: bool = True, express: bool = False, check: bool = True) -> Publisher:
+        assert self.session is not None
+        if reliable:
+            qos = dict(
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+                priority=zenoh.Priority.DATA,
+            )
+        else:
+            qos = dict(
+                congestion_control=zenoh.CongestionControl.DROP,
+                reliability=zenoh.Reliability.BEST_EFFORT,
+                priority=zenoh.Priority.DATA_HIGH,
+            )
+        pub = self.session.declare_publisher(key, express=express, **qos)
+        return Publisher(key, pub, check)
+
+    def subscribe(self, key: str) -> Subscription:
+        assert self.session is not None and self._loop is not None
+        sub = Subscription(self.session, key, self._loop)
+        self._subs.append(sub)
+        return sub
+
+    def announce(self) -> None:
+        """Declare this service alive. Call after its subscribers are declared."""
+        assert self.session is not None
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.service))
+
+    def alive_services(self, timeout: float = 1.0) -> set[str]:
+        assert self.session is not None
+        names = set()
+        for reply in self.session.liveliness().get(self.keys.alive("*"), timeout=timeout):
+            if reply.ok is not None:
+                names.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        return names
+
+    async def wait_for_services(self, names: Iterable[str], timeout: float = 30.0) -> set[str]:
+        """Wait until every named service has announced itself; returns the missing ones."""
+        want = set(names)
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while True:
+            up = await asyncio.to_thread(self.alive_services, 0.5)
+            missing = want - up
+            if not missing or loop.time() > deadline:
+                return missing
+            await asyncio.sleep(0.05)
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.close()
+        self._subs.clear()
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except zenoh.ZError:
+                pass
+            self._token = None
+        if self.session is not None:
+            session, self.session = self.session, None
+            # zenoh's close can wait on in-flight work; never let it hang a shutdown.
+            t = threading.Thread(target=session.close, daemon=True)
+            t.start()
+            t.join(timeout=3.0)

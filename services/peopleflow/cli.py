@@ -1,0 +1,59 @@
+"""The `peopleflow` command. Each subcommand lives in `peopleflow/commands/<name>.py`
+with `add_arguments(parser)` and `main(args) -> int`; it is imported only when used."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .config import SiteError
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    # name: (module under peopleflow.commands, one-line help)
+    "demo": ("demo", "run the embedded simulated hall through the whole pipeline"),
+    "run": ("run", "run the whole service graph for a site"),
+    "calibrate": ("calibrate", "background models, spatial and temporal alignment of a site's sensors"),
+    "simulate": ("simulate", "simulate a site: logs in the contract's formats, a site file, ground truth"),
+    "service": ("service", "run one service of the graph (a driver or replayer, time-sync, fusion, ...)"),
+    "inspect": ("inspect", "time span, scan count, mean interval, beams and bad lines of each log"),
+    "recover": ("recover", "turn a truncated MCAP capture into a valid indexed one"),
+    "export": ("export", "write tracks.csv, events.csv, detections.csv from an MCAP capture"),
+    "events": ("events", "print a site's events live as they happen"),
+    "eval": ("evaluate", "score tracks against ground truth (CLEAR-MOT, detection AP, event F1)"),
+    "fake-sensor": ("fake_sensor", "serve a fake SICK or Hokuyo sensor on TCP, with fault injection"),
+}
+
+
+def build_parser(load: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="peopleflow", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == load:
+            importlib.import_module(f"peopleflow.commands.{module}").add_arguments(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    if chosen not in COMMANDS:
+        chosen = None
+    parser = build_parser(load=chosen)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    module = importlib.import_module(f"peopleflow.commands.{COMMANDS[args.command][0]}")
+    try:
+        return int(module.main(args) or 0)
+    except SiteError as e:
+        print(f"peopleflow {args.command}: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,124 @@
+"""Messages: msgpack encoding checked against the JSON Schemas in `schemas/`.
+
+`schemas/<kind>.json` is the one definition of each message kind; the recorder
+writes the same text into MCAP files. Every message is a msgpack map with the
+envelope `kind`, `v` (schema version), `source`, `seq` and `stamp_ns`.
+
+Binary fields (`x-msgpack: bin` in the schema) are msgpack bin; JSON Schema has
+no bytes type, so validation checks them for bytes and the rest with
+fastjsonschema.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import fastjsonschema
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
+
+
+class MessageError(ValueError):
+    """A message that does not decode or does not match its schema."""
+
+
+@dataclass(frozen=True)
+class Schema:
+    kind: str
+    text: str  # the JSON Schema as written in schemas/, byte for byte
+    binary_fields: frozenset[str]
+    validate: Any
+
+
+@cache
+def kinds() -> tuple[str, ...]:
+    return tuple(sorted(p.stem for p in SCHEMA_DIR.glob("*.json")))
+
+
+@cache
+def schema(kind: str) -> Schema:
+    path = SCHEMA_DIR / f"{kind}.json"
+    if not path.exists():
+        raise MessageError(f"unknown message kind {kind!r}")
+    text = path.read_text(encoding="utf-8")
+    doc = json.loads(text)
+    binary = frozenset(k for k, v in doc.get("properties", {}).items() if v.get("x-msgpack") == "bin")
+    return Schema(kind, text, binary, fastjsonschema.compile(doc))
+
+
+def validate(msg: dict[str, Any]) -> dict[str, Any]:
+    """Check a message against its kind's schema; returns it unchanged or raises MessageError."""
+    if not isinstance(msg, dict):
+        raise MessageError(f"message is a {type(msg).__name__}, not a map")
+    kind = msg.get("kind")
+    if not isinstance(kind, str):
+        raise MessageError("message has no kind")
+    sch = schema(kind)
+    shallow = msg
+    if sch.binary_fields:
+        shallow = dict(msg)
+        for f in sch.binary_fields:
+            if f in shallow:
+                if not isinstance(shallow[f], bytes | bytearray | memoryview):
+                    raise MessageError(f"{kind}.{f} must be binary")
+                shallow[f] = ""
+    try:
+        sch.validate(shallow)
+    except fastjsonschema.JsonSchemaException as e:
+        raise MessageError(f"{kind}: {e.message}") from None
+    return msg
+
+
+def make(kind: str, source: str, seq: int, stamp_ns: int, **fields: Any) -> dict[str, Any]:
+    """Build a message with the envelope filled in."""
+    return {"kind": kind, "v": SCHEMA_VERSION, "source": source, "seq": int(seq), "stamp_ns": int(stamp_ns), **fields}
+
+
+def encode(msg: dict[str, Any], check: bool = True) -> bytes:
+    if check:
+        validate(msg)
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+def decode(data: bytes | bytearray | memoryview, check: bool = True) -> dict[str, Any]:
+    try:
+        msg = msgpack.unpackb(data, raw=False)
+    except Exception as e:  # msgpack raises several unrelated types for bad input
+        raise MessageError(f"not msgpack: {e}") from None
+    if check:
+        validate(msg)
+    return msg
+
+
+# Arrays travel as little-endian bytes.
+
+def f32_bytes(a: np.ndarray) -> bytes:
+    return np.ascontiguousarray(a, dtype="<f4").tobytes()
+
+
+def i32_bytes(a: np.ndarray) -> bytes:
+    return np.ascontiguousarray(a, dtype="<i4").tobytes()
+
+
+def f32_array(b: bytes) -> np.ndarray:
+    return np.frombuffer(b, dtype="<f4")
+
+
+def i32_array(b: bytes) -> np.ndarray:
+    return np.frombuffer(b, dtype="<i4")
+
+
+def points_bytes(xy: np.ndarray) -> bytes:
+    """(N, 2) points as interleaved float32 x, y."""
+    return f32_bytes(np.asarray(xy, dtype=np.float64).reshape(-1, 2))
+
+
+def points_array(b: bytes) -> np.ndarray:
+    return f32_array(b).reshape(-1, 2)
