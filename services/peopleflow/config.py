@@ -35,6 +35,8 @@ SENSOR_MODELS: dict[str, SensorModel] = {
 }
 
 DETECTORS = ("background", "segments")
+# Service names of the graph: a sensor id may not take one (each sensor's driver or replayer is a service named by its id).
+RESERVED_NAMES = ("recorder", "timesync", "fusion", "tracking", "events", "supervisor", "follower")
 
 
 @dataclass(frozen=True)
@@ -232,6 +234,8 @@ def _parse_sensor(s: Any, i: int, folder: Path, fail, check_files: bool) -> Sens
     sid = s.get("id")
     if not isinstance(sid, str) or not sid or not all(c.isalnum() or c in "-_" for c in sid):
         raise fail(f"sensor #{i + 1}: id must be a non-empty word of letters, digits, '-' or '_'")
+    if sid in RESERVED_NAMES:
+        raise fail(f"sensor {sid!r}: that id is the name of a service; choose another")
     model_name = s.get("model")
     if model_name not in SENSOR_MODELS:
         raise fail(f"sensor {sid!r}: unknown sensor model {model_name!r} (expected one of {', '.join(SENSOR_MODELS)})")

@@ -18,11 +18,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .. import messages
+from .. import graph, messages
 from ..bus import Bus, Publisher
 from ..config import Site
 
 STATUS_PERIOD_S = 1.0
+ACK_PERIOD_S = 0.005
+FLOW_WINDOW = 256  # messages a --fast producer may run ahead of its slowest consumer
 
 
 @dataclass
@@ -50,6 +52,13 @@ class ServiceContext:
         self._status_seq = 0
         self._flow_pub: Publisher | None = None
         self._flow_seq = 0
+        self._acked: dict[str, int] = {}
+        self._ack_dirty = False
+        self._ack_task: asyncio.TimerHandle | None = None
+        self._flow_sub = None
+        self._flow_task: asyncio.Future | None = None
+        self.acks: dict[str, dict[str, int]] = {}  # consumer -> stream -> acked seq
+        self.acks_changed = asyncio.Event()
 
     def count(self, name: str, n: int = 1) -> None:
         self.counters[name] = self.counters.get(name, 0) + n
@@ -79,12 +88,85 @@ class ServiceContext:
         except Exception:  # status is best effort; never kill a service over it
             pass
 
-    def ack(self, acked: dict[str, int]) -> None:
-        """Flow control: tell replayers which scan seqs this service has fully processed."""
+    # --- flow control (only --fast replays wait on it; acks are cheap and always sent) ---
+
+    def consumed(self, stream: str, seq: int) -> None:
+        """Record that the message `seq` of `stream` is fully processed (outputs published)."""
+        if seq > self._acked.get(stream, -1):
+            self._acked[stream] = seq
+            self._ack_dirty = True
+            if self._ack_task is None:
+                self._ack_task = asyncio.get_running_loop().call_later(ACK_PERIOD_S, self.flush_acks)
+
+    def flush_acks(self) -> None:
+        self._ack_task = None
+        if not self._ack_dirty:
+            return
+        self._ack_dirty = False
         if self._flow_pub is None:
             self._flow_pub = self.bus.publisher(self.keys.flow(self.name))
-        self._flow_pub.put(messages.make("flow", self.name, self._flow_seq, time.time_ns(), service=self.name, acked=dict(acked)))
+        msg = messages.make("flow", self.name, self._flow_seq, time.time_ns(), service=self.name, acked=dict(self._acked))
         self._flow_seq += 1
+        self._flow_pub.put(msg)
+
+    def gate(self, stream: str, window: int = FLOW_WINDOW) -> FlowGate:
+        """A gate for a stream this service produces (see FlowGate)."""
+        if self._flow_sub is None:
+            self._flow_sub = self.bus.subscribe(self.keys.flow("*"))
+            self._flow_task = asyncio.ensure_future(self._read_acks())
+        return FlowGate(self, stream, graph.consumers(self.site, stream), window)
+
+    async def _read_acks(self) -> None:
+        assert self._flow_sub is not None
+        async for _key, msg in self._flow_sub.messages():
+            if msg["kind"] == "flow":
+                self.acks.setdefault(msg["service"], {}).update(msg["acked"])
+                self.acks_changed.set()
+
+    def end(self, stream: str, last_seq: int) -> None:
+        """Publish the end-of-stream marker of a stream this service produced."""
+        pub = self.bus.publisher(self.keys.end(self.name))
+        pub.put(messages.make("end", self.name, 0, time.time_ns(), stream=stream, last_seq=int(last_seq)))
+
+
+class FlowGate:
+    """End-to-end flow control for --fast replay.
+
+    A producer calls `await gate.room(seq)` before publishing message `seq`; it
+    returns once every consumer of the stream (graph.consumers) has acknowledged
+    `seq - window` or later. Outside --fast it returns at once. `await
+    gate.drained(last_seq)` waits until every consumer has acknowledged the end.
+    """
+
+    def __init__(self, ctx: ServiceContext, stream: str, consumers: tuple[str, ...], window: int):
+        self.ctx, self.stream, self.consumers, self.window = ctx, stream, consumers, window
+        self.enabled = ctx.options.fast
+
+    def min_acked(self) -> int:
+        return min((self.ctx.acks.get(c, {}).get(self.stream, -1) for c in self.consumers), default=1 << 62)
+
+    async def room(self, seq: int) -> None:
+        if not self.enabled:
+            return
+        while seq - self.min_acked() > self.window:
+            self.ctx.acks_changed.clear()
+            if seq - self.min_acked() <= self.window:
+                break
+            await self.ctx.acks_changed.wait()
+
+    async def drained(self, last_seq: int, timeout: float | None = None) -> bool:
+        if not self.enabled:
+            return True
+        try:
+            async with asyncio.timeout(timeout):
+                while self.min_acked() < last_seq:
+                    self.ctx.acks_changed.clear()
+                    if self.min_acked() >= last_seq:
+                        break
+                    await self.ctx.acks_changed.wait()
+        except TimeoutError:
+            return False
+        return True
 
 
 ServiceMain = Callable[[ServiceContext], Awaitable[int | None]]
@@ -124,6 +206,9 @@ async def _serve(site: Site, name: str, main: ServiceMain, options: ServiceOptio
             raise
         finally:
             hb.cancel()
+            if ctx._flow_task is not None:
+                ctx._flow_task.cancel()
+            ctx.flush_acks()
         return rc
 
 

@@ -1,0 +1,73 @@
+"""The service graph of a site: which services run, what each consumes, who must
+acknowledge what in a --fast replay, and which end-of-stream markers close a run.
+
+Every process derives the same graph from the site file, so no list of peers is
+passed around. Streams are named by their bus key below the site root
+(`sensor/<id>/scan`, `detections`, `tracks`, `events`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .config import Site
+
+STAGES = ("timesync", "fusion", "tracking", "events")
+RECORDER = "recorder"
+RESERVED = (*STAGES, RECORDER, "supervisor")
+
+
+def scan_stream(sensor_id: str) -> str:
+    return f"sensor/{sensor_id}/scan"
+
+
+def odom_stream(sensor_id: str) -> str:
+    return f"sensor/{sensor_id}/odom"
+
+
+DETECTIONS, TRACKS, EVENTS = "detections", "tracks", "events"
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    name: str
+    role: str  # "sensor" (driver or replayer), "stage" or "recorder"
+    produces: tuple[str, ...]  # gated streams this service publishes
+
+
+def services(site: Site) -> list[ServiceSpec]:
+    """All services of the site's graph, in start order (recorder first, so it misses nothing)."""
+    out = [ServiceSpec(RECORDER, "recorder", ())]
+    out.append(ServiceSpec("timesync", "stage", ()))
+    out.append(ServiceSpec("fusion", "stage", (DETECTIONS,)))
+    out.append(ServiceSpec("tracking", "stage", (TRACKS,)))
+    out.append(ServiceSpec("events", "stage", (EVENTS,)))
+    for s in site.sensors:
+        streams = (scan_stream(s.id),) + ((odom_stream(s.id),) if s.odom_topic else ())
+        out.append(ServiceSpec(s.id, "sensor", streams))
+    return out
+
+
+def consumers(site: Site, stream: str) -> tuple[str, ...]:
+    """Services that must acknowledge a stream before a --fast producer may run ahead."""
+    if stream.startswith("sensor/"):
+        return ("fusion", RECORDER)
+    if stream == DETECTIONS:
+        return ("tracking", RECORDER)
+    if stream == TRACKS:
+        return ("events", RECORDER)
+    if stream == EVENTS:
+        return (RECORDER,)
+    return ()
+
+
+def stream_of(rel_key: str) -> str:
+    """The flow-control stream a key below the site root belongs to."""
+    if rel_key.startswith("events/"):
+        return EVENTS
+    return rel_key
+
+
+def producers(site: Site) -> list[str]:
+    """Services whose end-of-stream markers the recorder waits for before it closes a finite run."""
+    return [s.name for s in services(site) if s.produces]
