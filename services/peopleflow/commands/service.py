@@ -1,0 +1,58 @@
+"""`peopleflow service NAME --site SITE`: run one service of the graph as this process.
+
+NAME is a stage (timesync, fusion, tracking, events, recorder) or a sensor id:
+that sensor's live driver (tcp://, serial://) or log replayer (file:, rosbag:, mcap:).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from pathlib import Path
+
+from ..config import load_site
+from ..services.base import ServiceOptions, run_service
+
+STAGE_MODULES = {
+    "recorder": "peopleflow.services.recorder",
+    "timesync": "peopleflow.services.timesync",
+    "fusion": "peopleflow.services.fusion",
+    "tracking": "peopleflow.services.tracking",
+    "events": "peopleflow.services.events",
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("name", help="stage name or sensor id")
+    p.add_argument("--site", required=True, help="site file (TOML)")
+    p.add_argument("--out", type=Path, help="output folder (recorder)")
+    p.add_argument("--fast", action="store_true", help="replay as fast as the graph consumes, with flow control")
+    p.add_argument("--speed", type=float, default=1.0, help="replay speed factor without --fast")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--t0-ns", type=int, help="replay clock origin on the reference clock (set by run)")
+    p.add_argument("--start-at", type=float, help="wall time (epoch s) at which t0 is replayed (set by run)")
+    p.add_argument("--time-offset-ms", type=float, default=0.0, help="this sensor's clock offset, for replay pacing")
+
+
+def main(args: argparse.Namespace) -> int:
+    site = load_site(args.site)
+    extra = {"t0_ns": args.t0_ns, "start_at": args.start_at, "time_offset_ms": args.time_offset_ms}
+    options = ServiceOptions(out_dir=args.out, fast=args.fast, speed=args.speed, duration=args.duration, extra=extra)
+    if args.name in STAGE_MODULES:
+        module = importlib.import_module(STAGE_MODULES[args.name])
+        return run_service(site, args.name, module.main, options)
+    try:
+        sensor = site.sensor(args.name)
+    except KeyError:
+        names = ", ".join([*STAGE_MODULES, *(s.id for s in site.sensors)])
+        print(f"peopleflow service: {site.path}: no service {args.name!r} (expected one of {names})", file=sys.stderr)
+        return 2
+    if sensor.live:
+        from ..services import driver as module
+    elif sensor.recorded:
+        from ..services import replayer as module
+    else:
+        print(f"peopleflow service: {site.path}: sensor {sensor.id!r}: source {sensor.source!r} cannot run as a service", file=sys.stderr)
+        return 2
+    return run_service(site, sensor.id, lambda ctx: module.main(ctx, sensor), options)

@@ -1,0 +1,239 @@
+"""The supervisor behind `peopleflow run`: hosts the bus endpoint, starts every
+service of the site's graph as its own process, restarts a crashed one with
+back-off, and stops them all cleanly, the recorder last, so the capture is complete.
+
+A finite run (every sensor a recorded log) ends when the recorder has seen the
+end of every stream and closed its files; a live run ends after --duration or on
+Ctrl-C / SIGTERM.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from . import graph
+from .bus import ENV_ENDPOINT, Bus, endpoint_for
+from .config import Site, SiteError
+
+STOP_GRACE_S = 10.0
+RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 5.0, 10.0, 30.0)
+MAX_RESTARTS = 8
+RECORDER_CLOSE_S = 20.0
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    next_start: float = 0.0
+    exit_code: int | None = None
+    finished: bool = False  # exited by itself with status 0
+    started_at: float = 0.0
+
+
+@dataclass
+class RunOptions:
+    out_dir: Path
+    fast: bool = False
+    speed: float = 1.0
+    duration: float | None = None
+    extra_args: dict[str, list[str]] = field(default_factory=dict)  # per service
+
+
+def calibration_offsets(site: Site) -> dict[str, float]:
+    """time_offset_ms of each sensor from the site's calibration file (0 where unknown)."""
+    if site.calibration_file is None or not site.calibration_file.exists():
+        return {}
+    try:
+        doc = json.loads(site.calibration_file.read_text())
+        return {k: float(v.get("time_offset_ms", 0.0)) for k, v in doc.get("sensors", {}).items()}
+    except (OSError, ValueError, AttributeError) as e:
+        raise SiteError(f"{site.calibration_file}: invalid calibration file: {e}") from None
+
+
+def first_stamp_ns(site: Site, sensor_id: str) -> int | None:
+    from .io.sources import read_sensor
+
+    sensor = site.sensor(sensor_id)
+    if sensor.kind not in ("file", "rosbag"):
+        return None
+    for rec in read_sensor(sensor, report=lambda _line: None):
+        return rec.stamp_ns
+    return None
+
+
+def check_endpoint_free(endpoint: str) -> None:
+    proto, _, hostport = endpoint.partition("/")
+    host, _, port = hostport.rpartition(":")
+    if proto != "tcp" or not port.isdigit():
+        return
+    with socket.socket() as s:
+        try:
+            s.bind((host or "127.0.0.1", int(port)))
+        except OSError:
+            raise SiteError(f"bus endpoint {endpoint} is in use (another peopleflow run?); set [bus] endpoint in the site file or {ENV_ENDPOINT}") from None
+
+
+class Supervisor:
+    def __init__(self, site: Site, options: RunOptions, on_event: Callable[[str, dict[str, Any]], None] | None = None):
+        self.site = site
+        self.options = options
+        self.on_event = on_event  # (key, message) for every status/event message: the live console
+        self.children: dict[str, Child] = {}
+        self.status: dict[str, dict[str, Any]] = {}
+        self.stop_requested = asyncio.Event()
+        self.endpoint = endpoint_for(site.bus)
+
+    def _argv(self, name: str, t0_ns: int | None, start_at: float, offsets: dict[str, float]) -> list[str]:
+        o = self.options
+        argv = [sys.executable, "-m", "peopleflow.cli", "service", name, "--site", str(self.site.path), "--out", str(o.out_dir)]
+        if o.fast:
+            argv.append("--fast")
+        argv += ["--speed", str(o.speed)]
+        if o.duration:
+            argv += ["--duration", str(o.duration)]
+        if name in {s.id for s in self.site.sensors}:
+            if t0_ns is not None:
+                argv += ["--t0-ns", str(t0_ns)]
+            argv += ["--start-at", repr(start_at), "--time-offset-ms", str(offsets.get(name, 0.0))]
+        return argv + o.extra_args.get(name, [])
+
+    def _spawn(self, child: Child) -> None:
+        env = dict(os.environ)
+        env[ENV_ENDPOINT] = self.endpoint
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        child.proc = subprocess.Popen(child.argv, env=env, stdin=subprocess.DEVNULL)
+        child.started_at = time.time()
+        child.exit_code = None
+
+    async def run(self) -> int:
+        site, o = self.site, self.options
+        o.out_dir.mkdir(parents=True, exist_ok=True)
+        check_endpoint_free(self.endpoint)
+        offsets = calibration_offsets(site)
+        finite = all(s.recorded for s in site.sensors)
+        t0_ns = None
+        if finite and not o.fast:
+            firsts = [t + int(offsets.get(s.id, 0.0) * 1e6) for s in site.sensors if (t := first_stamp_ns(site, s.id)) is not None]
+            t0_ns = min(firsts) if firsts else None
+        start_at = time.time() + 3.0  # time for every process to come up before the first scan is due
+
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, self.stop_requested.set)
+
+        async with Bus(site, "supervisor", listen=True) as bus:
+            watch = bus.subscribe(bus.keys.status("*"))
+            events = bus.subscribe(bus.keys.events("*"))
+            watchers = [asyncio.ensure_future(self._watch(watch)), asyncio.ensure_future(self._watch(events))]
+            for spec in graph.services(site):
+                child = Child(spec.name, self._argv(spec.name, t0_ns, start_at, offsets))
+                self.children[spec.name] = child
+                self._spawn(child)
+            rc = await self._supervise(finite)
+            await self._stop_all()
+            for w in watchers:
+                w.cancel()
+        return rc
+
+    async def _watch(self, sub) -> None:
+        async for key, msg in sub.messages():
+            if msg["kind"] == "status":
+                self.status[msg["service"]] = msg
+            if self.on_event:
+                self.on_event(key, msg)
+
+    async def _supervise(self, finite: bool) -> int:
+        o = self.options
+        deadline = time.time() + o.duration if o.duration else None
+        recorder = self.children[graph.RECORDER]
+        rc = 0
+        producers_done_at = None
+        while True:
+            if self.stop_requested.is_set():
+                return 130 if not finite else 0
+            if deadline and time.time() > deadline:
+                return 0
+            for child in self.children.values():
+                if child.proc is None:
+                    if time.time() >= child.next_start:
+                        self._spawn(child)
+                    continue
+                code = child.proc.poll()
+                if code is None or child.finished:
+                    continue
+                child.exit_code = code
+                if code == 0:
+                    child.finished = True
+                    continue
+                if child.restarts >= MAX_RESTARTS:
+                    print(f"peopleflow run: service {child.name} failed {child.restarts + 1} times (exit {code}); giving up on it", file=sys.stderr)
+                    child.finished = True
+                    rc = 1
+                    continue
+                delay = RESTART_BACKOFF_S[min(child.restarts, len(RESTART_BACKOFF_S) - 1)]
+                print(f"peopleflow run: service {child.name} exited with status {code}; restarting in {delay:g} s", file=sys.stderr)
+                child.restarts += 1
+                child.proc = None
+                child.next_start = time.time() + delay
+            if finite and recorder.finished:
+                return rc
+            producers = [self.children[n] for n in graph.producers(self.site)]
+            if finite and all(c.finished for c in producers) and not recorder.finished:
+                # Every producer is done: give the recorder a bounded time to see the ends and close.
+                producers_done_at = producers_done_at or time.time()
+                if time.time() - producers_done_at > RECORDER_CLOSE_S:
+                    print("peopleflow run: recorder did not finish after every stream ended; stopping it", file=sys.stderr)
+                    return rc
+            await asyncio.sleep(0.05)
+
+    async def _stop_all(self) -> None:
+        """Sensors first, then the stages, the recorder last."""
+        order = [s.name for s in graph.services(self.site)]
+        recorder = order.pop(0)
+        sensors = [n for n in order if n in {s.id for s in self.site.sensors}]
+        stages = [n for n in order if n not in sensors]
+        for group in (sensors, stages, [recorder]):
+            await self._stop(group)
+
+    async def _stop(self, names: list[str]) -> None:
+        procs = [self.children[n].proc for n in names if self.children[n].proc is not None]
+        live = [p for p in procs if p.poll() is None]
+        for p in live:
+            p.send_signal(signal.SIGTERM)
+        deadline = time.time() + STOP_GRACE_S
+        while any(p.poll() is None for p in live) and time.time() < deadline:
+            await asyncio.sleep(0.05)
+        for p in live:
+            if p.poll() is None:
+                print(f"peopleflow run: service pid {p.pid} did not stop in {STOP_GRACE_S:g} s; killing it", file=sys.stderr)
+                p.kill()
+                p.wait()
+        for n in names:
+            c = self.children[n]
+            if c.proc is not None and c.exit_code is None:
+                c.exit_code = c.proc.returncode
+
+    def summary(self) -> list[str]:
+        lines = []
+        for name, child in self.children.items():
+            st = self.status.get(name, {})
+            counters = st.get("counters", {})
+            shown = ", ".join(f"{k}={v}" for k, v in counters.items() if not isinstance(v, float) or v == v)
+            lines.append(f"  {name:<10} exit={child.exit_code} restarts={child.restarts} {st.get('state', '?'):<8} {shown}")
+        return lines
