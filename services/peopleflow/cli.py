@@ -25,13 +25,24 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def _command_module(name: str):
+    module = f"peopleflow.commands.{COMMANDS[name][0]}"
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name != module:
+            raise
+        print(f"peopleflow {name}: this command is not available in this build", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def build_parser(load: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="peopleflow", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (module, help_text) in COMMANDS.items():
+    for name, (_module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         if name == load:
-            importlib.import_module(f"peopleflow.commands.{module}").add_arguments(p)
+            _command_module(name).add_arguments(p)
     return parser
 
 
@@ -45,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    module = importlib.import_module(f"peopleflow.commands.{COMMANDS[args.command][0]}")
+    module = _command_module(args.command)
     try:
         return int(module.main(args) or 0)
     except SiteError as e:
