@@ -27,6 +27,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import socket
 import threading
 from collections import deque
 from collections.abc import AsyncIterator, Iterable
@@ -95,6 +96,13 @@ class Keys:
     @property
     def everything(self) -> str:
         return f"{self.root}/**"
+
+
+def free_loopback_endpoint() -> str:
+    """A free TCP port on loopback, as a zenoh endpoint (demo and tests: one bus per run)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 def endpoint_for(bus: BusConfig) -> str:
