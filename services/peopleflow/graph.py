@@ -35,23 +35,27 @@ class ServiceSpec:
     produces: tuple[str, ...]  # gated streams this service publishes
 
 
-def services(site: Site) -> list[ServiceSpec]:
+MODES = ("full", "record")  # record: drivers or replayers and the recorder only (raw capture)
+
+
+def services(site: Site, mode: str = "full") -> list[ServiceSpec]:
     """All services of the site's graph, in start order (recorder first, so it misses nothing)."""
     out = [ServiceSpec(RECORDER, "recorder", ())]
-    out.append(ServiceSpec("timesync", "stage", ()))
-    out.append(ServiceSpec("fusion", "stage", (DETECTIONS,)))
-    out.append(ServiceSpec("tracking", "stage", (TRACKS,)))
-    out.append(ServiceSpec("events", "stage", (EVENTS,)))
+    if mode == "full":
+        out.append(ServiceSpec("timesync", "stage", ()))
+        out.append(ServiceSpec("fusion", "stage", (DETECTIONS,)))
+        out.append(ServiceSpec("tracking", "stage", (TRACKS,)))
+        out.append(ServiceSpec("events", "stage", (EVENTS,)))
     for s in site.sensors:
         streams = (scan_stream(s.id),) + ((odom_stream(s.id),) if s.odom_topic else ())
         out.append(ServiceSpec(s.id, "sensor", streams))
     return out
 
 
-def consumers(site: Site, stream: str) -> tuple[str, ...]:
+def consumers(site: Site, stream: str, mode: str = "full") -> tuple[str, ...]:
     """Services that must acknowledge a stream before a --fast producer may run ahead."""
     if stream.startswith("sensor/"):
-        return ("fusion", RECORDER)
+        return ("fusion", RECORDER) if mode == "full" else (RECORDER,)
     if stream == DETECTIONS:
         return ("tracking", RECORDER)
     if stream == TRACKS:
@@ -68,6 +72,6 @@ def stream_of(rel_key: str) -> str:
     return rel_key
 
 
-def producers(site: Site) -> list[str]:
+def producers(site: Site, mode: str = "full") -> list[str]:
     """Services whose end-of-stream markers the recorder waits for before it closes a finite run."""
-    return [s.name for s in services(site) if s.produces]
+    return [s.name for s in services(site, mode) if s.produces]

@@ -51,6 +51,7 @@ class RunOptions:
     fast: bool = False
     speed: float = 1.0
     duration: float | None = None
+    graph: str = "full"  # graph.MODES: "record" runs only drivers or replayers and the recorder
     extra_args: dict[str, list[str]] = field(default_factory=dict)  # per service
 
 
@@ -103,7 +104,7 @@ class Supervisor:
         argv = [sys.executable, "-m", "peopleflow.cli", "service", name, "--site", str(self.site.path), "--out", str(o.out_dir)]
         if o.fast:
             argv.append("--fast")
-        argv += ["--speed", str(o.speed)]
+        argv += ["--speed", str(o.speed), "--graph", o.graph]
         if o.duration:
             argv += ["--duration", str(o.duration)]
         if name in {s.id for s in self.site.sensors}:
@@ -141,7 +142,7 @@ class Supervisor:
             watch = bus.subscribe(bus.keys.status("*"))
             events = bus.subscribe(bus.keys.events("*"))
             watchers = [asyncio.ensure_future(self._watch(watch)), asyncio.ensure_future(self._watch(events))]
-            for spec in graph.services(site):
+            for spec in graph.services(site, o.graph):
                 child = Child(spec.name, self._argv(spec.name, t0_ns, start_at, offsets))
                 self.children[spec.name] = child
                 self._spawn(child)
@@ -193,7 +194,7 @@ class Supervisor:
                 child.next_start = time.time() + delay
             if finite and recorder.finished:
                 return rc
-            producers = [self.children[n] for n in graph.producers(self.site)]
+            producers = [self.children[n] for n in graph.producers(self.site, o.graph)]
             if finite and all(c.finished for c in producers) and not recorder.finished:
                 # Every producer is done: give the recorder a bounded time to see the ends and close.
                 producers_done_at = producers_done_at or time.time()
@@ -204,7 +205,7 @@ class Supervisor:
 
     async def _stop_all(self) -> None:
         """Sensors first, then the stages, the recorder last."""
-        order = [s.name for s in graph.services(self.site)]
+        order = [s.name for s in graph.services(self.site, self.options.graph)]
         recorder = order.pop(0)
         sensors = [n for n in order if n in {s.id for s in self.site.sensors}]
         stages = [n for n in order if n not in sensors]

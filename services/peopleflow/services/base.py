@@ -33,7 +33,7 @@ class ServiceOptions:
     fast: bool = False
     speed: float = 1.0
     duration: float | None = None
-    flow_consumers: tuple[str, ...] = ()  # --fast: services whose acks gate a replayer
+    graph: str = "full"  # which graph this service is part of (graph.MODES)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -114,7 +114,7 @@ class ServiceContext:
         if self._flow_sub is None:
             self._flow_sub = self.bus.subscribe(self.keys.flow("*"))
             self._flow_task = asyncio.ensure_future(self._read_acks())
-        return FlowGate(self, stream, graph.consumers(self.site, stream), window)
+        return FlowGate(self, stream, graph.consumers(self.site, stream, self.options.graph), window)
 
     async def _read_acks(self) -> None:
         assert self._flow_sub is not None

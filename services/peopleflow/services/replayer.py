@@ -62,7 +62,7 @@ async def main(ctx: ServiceContext, sensor: Sensor) -> int:
     odom_pub = ctx.bus.publisher(ctx.keys.odom(sensor.id), reliable=True, check=False)
     scan_gate, odom_gate = ctx.gate(scan_stream), ctx.gate(odom_stream)
     ctx.announce()
-    missing = await ctx.bus.wait_for_services(graph.consumers(ctx.site, scan_stream), WAIT_FOR_CONSUMERS_S)
+    missing = await ctx.bus.wait_for_services(graph.consumers(ctx.site, scan_stream, opts.graph), WAIT_FOR_CONSUMERS_S)
     if missing:
         ctx.report(f"{sensor.id}: consumers not up after {WAIT_FOR_CONSUMERS_S:.0f} s: {', '.join(sorted(missing))}; replaying anyway")
 
