@@ -6,6 +6,7 @@ import asyncio
 from pathlib import Path
 
 import pytest
+
 from busutil import free_port, isolated_env, memory_site, python, unique_site_name
 from message_examples import examples
 from peopleflow import messages

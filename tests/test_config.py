@@ -7,6 +7,7 @@ import subprocess
 import textwrap
 
 import pytest
+
 from busutil import PEOPLEFLOW
 from peopleflow.config import SiteError, load_site
 

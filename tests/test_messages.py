@@ -7,6 +7,7 @@ import json
 import msgpack
 import numpy as np
 import pytest
+
 from message_examples import examples
 from peopleflow import messages
 

@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import numpy as np
+
 from busutil import free_port, isolated_env, unique_site_name
 from peopleflow import graph, messages
 from peopleflow.bus import Bus
