@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import signal
 import sys
 import time
@@ -44,7 +45,7 @@ class ServiceContext:
         self.bus = bus
         self.options = options
         self.keys = bus.keys
-        self.counters: dict[str, Any] = {}
+        self.counters: dict[str, Any] = {"pid": os.getpid()}
         self.stopping = asyncio.Event()
         self.state = "starting"
         self.message = ""
