@@ -49,7 +49,7 @@ def _reader(path: str | Path):
     return AnyReader([p], default_typestore=get_typestore(Stores.LATEST))
 
 
-def _norm_topic(topic: str) -> str:
+def norm_topic(topic: str) -> str:
     return topic.lstrip("/")
 
 
@@ -125,8 +125,8 @@ def odom_from_msg(msg: Any) -> Odom:
 
 
 def _find(conns: list, topic: str, msgtype: str, path: Path, what: str) -> list:
-    want = _norm_topic(topic)
-    found = [c for c in conns if _norm_topic(c.topic) == want]
+    want = norm_topic(topic)
+    found = [c for c in conns if norm_topic(c.topic) == want]
     if not found:
         have = ", ".join(sorted({c.topic for c in conns if c.msgtype == msgtype})) or "none"
         raise BagError(f"{path}: no {what} topic {topic!r} (topics of type {msgtype}: {have})")
