@@ -1,0 +1,158 @@
+"""Per-sensor detectors behind one interface (pure).
+
+A detector turns one scan into the points that may belong to people, in the sensor
+frame, with a score per point (per segment for segment-based detectors: every point of
+a segment carries its segment's score). Several detectors implement `Detector`; the
+site file picks one per sensor (`detector = "background" | "segments"`; default:
+background for a fixed sensor, segments for a mobile one). A boosted segment classifier
+(roadmap) is one more class with the same `detect`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from . import foreground as fg
+from . import segments as sg
+from .params import from_dict
+
+
+@dataclass
+class Detection:
+    """What a detector found in one scan (sensor frame)."""
+
+    points: np.ndarray  # (N, 2) float64 metres
+    beams: np.ndarray  # (N,) int32 beam index of each point
+    scores: np.ndarray  # (N,) float32 in [0, 1]
+    segments: np.ndarray  # (N,) int32 segment / blob of each point
+    legs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (K, 2) leg centres if known
+    ready: bool = True  # False while a detector is still learning (no output yet)
+
+    @classmethod
+    def empty(cls, ready: bool = True) -> Detection:
+        z = np.zeros(0, dtype=np.int32)
+        return cls(np.zeros((0, 2)), z, np.zeros(0, dtype=np.float32), z.copy(), ready=ready)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+@runtime_checkable
+class Detector(Protocol):
+    name: str
+
+    def detect(self, ranges: np.ndarray, angles: np.ndarray) -> Detection: ...
+
+
+@dataclass(frozen=True)
+class BackgroundParams:
+    learn_scans: int = 100  # without a saved model: scans learnt before detecting
+    update: bool = False  # slow gated on-line update of the model (background.update)
+    update_rate: float = 0.002
+
+
+class BackgroundDetector:
+    """Foreground against a per-beam background model (fixed sensors).
+
+    `model` is anything with per-beam `mean` and `std` arrays (e.g.
+    peopleflow.algorithms.background.BackgroundModel). Without one, the first
+    `learn_scans` scans are learnt (background.fit) and nothing is detected meanwhile.
+    """
+
+    name = "background"
+
+    def __init__(
+        self,
+        model: Any | None = None,
+        params: fg.ForegroundParams | None = None,
+        bg: BackgroundParams | None = None,
+        range_max: float = 30.0,
+    ):
+        self.model = model
+        self.params = params or fg.ForegroundParams()
+        self.bg = bg or BackgroundParams()
+        self.range_max = range_max
+        self._learning: list[np.ndarray] = []
+
+    @property
+    def ready(self) -> bool:
+        return self.model is not None
+
+    def _fit(self, angles: np.ndarray) -> None:
+        from .background import fit
+
+        inc = float(angles[1] - angles[0]) if len(angles) > 1 else 0.0
+        self.model = fit(np.stack(self._learning), float(angles[0]), inc, range_max=self.range_max)
+        self._learning = []
+
+    def detect(self, ranges: np.ndarray, angles: np.ndarray) -> Detection:
+        r = np.asarray(ranges, dtype=np.float32)
+        if self.model is not None and len(self.model.mean) != len(r):
+            raise ValueError(f"scan has {len(r)} beams, background model {len(self.model.mean)}")
+        if self.model is None:
+            self._learning.append(r.copy())
+            if len(self._learning) >= self.bg.learn_scans:
+                self._fit(np.asarray(angles))
+            return Detection.empty(ready=False)
+        pts, beams, labels = fg.foreground(r, angles, self.model.mean, self.model.std, self.params)
+        if self.bg.update:
+            from .background import update
+
+            mask = np.zeros(len(r), dtype=bool)
+            mask[beams] = True
+            update(self.model, r, mask, rate=self.bg.update_rate)
+        return Detection(pts, beams, np.ones(len(pts), dtype=np.float32), labels)
+
+
+class SegmentDetector:
+    """Legs from jump-distance segments (mobile sensors: no background model)."""
+
+    name = "segments"
+
+    def __init__(self, params: sg.SegmentParams | None = None):
+        self.params = params or sg.SegmentParams()
+        self.ready = True
+
+    def detect(self, ranges: np.ndarray, angles: np.ndarray) -> Detection:
+        p = self.params
+        seg = sg.segment(ranges, angles, p)
+        if seg.count == 0:
+            return Detection.empty()
+        ok, centres = sg.leg_segments(seg, ranges, p)
+        legs = np.flatnonzero(ok)
+        seg_score = np.zeros(seg.count, dtype=np.float32)
+        seg_score[legs] = p.lone_score
+        for i, j in sg.pair_legs(centres[legs], p.pair_m):
+            seg_score[legs[i]] = seg_score[legs[j]] = p.paired_score
+        keep = ok[seg.labels]
+        # renumber kept segments 0..K-1 in the order of their legs
+        new_id = np.full(seg.count, -1, dtype=np.int32)
+        new_id[legs] = np.arange(len(legs), dtype=np.int32)
+        return Detection(
+            seg.xy[keep], seg.beams[keep], seg_score[seg.labels[keep]], new_id[seg.labels[keep]], centres[legs]
+        )
+
+
+DETECTORS: dict[str, Callable[..., Detector]] = {
+    "background": BackgroundDetector,
+    "segments": SegmentDetector,
+}
+
+
+def make_detector(kind: str, params: dict[str, Any] | None = None, model: Any | None = None, range_max: float = 30.0) -> Detector:
+    """The detector a site file names for a sensor.
+
+    `params` is the [fusion] table: its sub-tables [fusion.foreground] (ForegroundParams
+    and BackgroundParams) and [fusion.segments] (SegmentParams) tune the detectors.
+    """
+    params = params or {}
+    if kind == "background":
+        t = params.get("foreground", {})
+        return BackgroundDetector(model, from_dict(fg.ForegroundParams, t), from_dict(BackgroundParams, t), range_max)
+    if kind == "segments":
+        return SegmentDetector(from_dict(sg.SegmentParams, params.get("segments", {})))
+    raise ValueError(f"unknown detector {kind!r} (expected one of {', '.join(DETECTORS)})")

@@ -1,0 +1,262 @@
+"""Fusion of several sensors' foreground on the reference clock (pure: no bus, no clock).
+
+Frames: one fused frame per scan of the REFERENCE sensor, at that scan's stamp (the
+reference clock). Other sensors' stamps are put on the reference clock with their
+calibrated offsets (t_ref = t_sensor + time_offset_ms) and their points into the site
+frame with their calibrated poses (or, for a mobile sensor, with its mounting pose on
+the platform and the platform's odometry pose at the scan's time: the site frame is
+then the odometry frame).
+
+Each frame takes, per sensor, the scan nearest in time to the frame that is no older
+(or newer) than `window_ms`; points of a scan taken `dt` before the frame are moved by
+the velocity of the tracked person they belong to times `dt` (motion compensation),
+when the caller gives track motion.
+
+Order by time with watermarks: sensors are separate processes that race each other in
+a --fast replay, so a frame at reference time t is emitted only once every live sensor
+has delivered data past t (its watermark) or ended. In a live run a frame waits at most
+`max_wait_ms` (wall time, given by the caller) and a sensor silent for `dead_after_ms`
+is not waited for at all: a dead sensor degrades coverage, never the pipeline.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    window_ms: float = 60.0  # a sensor's scan joins a frame if this close in time
+    max_wait_ms: float = 100.0  # live: a frame waits at most this (wall time) for other sensors
+    dead_after_ms: float = 1000.0  # live: a sensor silent this long is not waited for
+    keep_ms: float = 2000.0  # history of scans kept per sensor (reference time)
+    compensate: bool = True  # move points of tracked people by their motion over the scan's age
+    compensate_radius_m: float = 0.6
+    max_pending: int = 10000  # frames held while waiting (bounded memory if a sensor stalls)
+
+
+# --- 2-D rigid transforms (x, y, yaw) ---
+
+def apply_pose(points: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:
+    """Points in a frame posed at (x, y, yaw) -> points in the parent frame."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.column_stack([x + c * p[:, 0] - s * p[:, 1], y + s * p[:, 0] + c * p[:, 1]])
+
+
+def inverse_pose(points: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:
+    """Points in the parent frame -> the frame posed at (x, y, yaw)."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    c, s = math.cos(yaw), math.sin(yaw)
+    dx, dy = p[:, 0] - x, p[:, 1] - y
+    return np.column_stack([c * dx + s * dy, -s * dx + c * dy])
+
+
+def compose(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
+    """Pose b given in frame a -> pose in a's parent."""
+    ax, ay, ayaw = a
+    bx, by, byaw = b
+    c, s = math.cos(ayaw), math.sin(ayaw)
+    return ax + c * bx - s * by, ay + s * bx + c * by, (ayaw + byaw + math.pi) % (2 * math.pi) - math.pi
+
+
+class OdomBuffer:
+    """Platform poses of a mobile sensor over time (reference clock), interpolated."""
+
+    def __init__(self, keep_ns: int = 10_000_000_000):
+        self.t: deque[int] = deque()
+        self.pose: deque[tuple[float, float, float]] = deque()
+        self.keep_ns = keep_ns
+
+    def add(self, t_ns: int, x: float, y: float, yaw: float) -> None:
+        if self.t and t_ns <= self.t[-1]:
+            return
+        self.t.append(int(t_ns))
+        self.pose.append((float(x), float(y), float(yaw)))
+        while len(self.t) > 2 and self.t[0] < t_ns - self.keep_ns:
+            self.t.popleft()
+            self.pose.popleft()
+
+    def at(self, t_ns: int) -> tuple[float, float, float] | None:
+        if not self.t:
+            return None
+        ts = np.fromiter(self.t, dtype=np.int64, count=len(self.t))
+        i = int(np.searchsorted(ts, t_ns))
+        if i <= 0:
+            return self.pose[0]
+        if i >= len(ts):
+            return self.pose[-1]
+        t0, t1 = ts[i - 1], ts[i]
+        u = (t_ns - t0) / max(t1 - t0, 1)
+        (x0, y0, a0), (x1, y1, a1) = self.pose[i - 1], self.pose[i]
+        da = (a1 - a0 + math.pi) % (2 * math.pi) - math.pi
+        return x0 + u * (x1 - x0), y0 + u * (y1 - y0), a0 + u * da
+
+
+@dataclass
+class SensorPoints:
+    """One scan's detected points, already in the site frame, on the reference clock."""
+
+    sensor: str
+    t_ns: int
+    seq: int
+    points: np.ndarray  # (N, 2) site frame
+    scores: np.ndarray  # (N,)
+
+
+@dataclass
+class FusedFrame:
+    frame: int
+    t_ns: int  # the reference scan's stamp (reference clock)
+    ref_seq: int
+    points: np.ndarray  # (M, 2) site frame
+    scores: np.ndarray  # (M,)
+    sensor_of: np.ndarray  # (M,) index into `sensors`
+    sensors: tuple[str, ...]
+    scan_seqs: dict[str, int]  # the scan of each sensor that went into the frame
+    acks: dict[str, int] = field(default_factory=dict)  # per sensor: scans up to this seq are done with
+
+
+@dataclass
+class _Pending:
+    t_ns: int
+    seq: int
+    wall: float | None
+
+
+class Fuser:
+    """Frames on the reference clock with per-sensor watermarks (see module docstring)."""
+
+    def __init__(self, reference: str, sensors: Iterable[str], params: FusionParams | None = None):
+        self.p = params or FusionParams()
+        self.reference = reference
+        self.sensors: tuple[str, ...] = tuple(dict.fromkeys([reference, *sensors]))
+        self.scans: dict[str, deque[SensorPoints]] = {s: deque() for s in self.sensors}
+        self.watermark: dict[str, int] = {s: -(1 << 62) for s in self.sensors}
+        self.last_wall: dict[str, float | None] = {s: None for s in self.sensors}
+        self.ended: set[str] = set()
+        self.pending: deque[_Pending] = deque()
+        self.frames = 0
+        self.dropped_late = 0  # scans that arrived after the frames they belonged to were out
+        self.emitted_t = -(1 << 62)
+
+    def add(self, sp: SensorPoints, wall: float | None = None) -> None:
+        """A sensor's scan (after detection and transformation)."""
+        if sp.sensor not in self.scans:
+            self.sensors = (*self.sensors, sp.sensor)
+            self.scans[sp.sensor] = deque()
+            self.watermark[sp.sensor] = -(1 << 62)
+            self.last_wall[sp.sensor] = None
+        q = self.scans[sp.sensor]
+        if sp.t_ns < self.emitted_t - self.p.window_ms * 1e6:
+            self.dropped_late += 1
+        # keep each sensor's history in time order even if a scan arrives late
+        if q and sp.t_ns < q[-1].t_ns:
+            items = sorted([*q, sp], key=lambda s: s.t_ns)
+            q.clear()
+            q.extend(items)
+        else:
+            q.append(sp)
+        self.watermark[sp.sensor] = max(self.watermark[sp.sensor], sp.t_ns)
+        self.last_wall[sp.sensor] = wall
+        if sp.sensor == self.reference:
+            if sp.t_ns > self.emitted_t:
+                self.pending.append(_Pending(sp.t_ns, sp.seq, wall))
+                if len(self.pending) > self.p.max_pending:
+                    self.pending.popleft()
+
+    def end(self, sensor: str) -> None:
+        self.ended.add(sensor)
+
+    @property
+    def all_ended(self) -> bool:
+        return all(s in self.ended for s in self.sensors)
+
+    def _waits_for(self, s: str, t_ns: int, arrived: float | None, wall: float | None) -> bool:
+        if s == self.reference or s in self.ended or self.watermark[s] > t_ns:
+            return False
+        if wall is None:  # --fast / offline: strict order, wait for the data or the end
+            return True
+        if arrived is not None and (wall - arrived) * 1e3 >= self.p.max_wait_ms:
+            return False
+        seen = self.last_wall[s]
+        return not (seen is None or (wall - seen) * 1e3 >= self.p.dead_after_ms)
+
+    def poll(self, wall: float | None = None, motion: tuple[np.ndarray, np.ndarray] | None = None, flush: bool = False) -> list[FusedFrame]:
+        """Frames that are ready now. wall: the caller's monotonic seconds in live runs
+        (None = strict order); motion: (positions (K, 2), velocities (K, 2)) of tracked
+        people at about the frame time, for motion compensation; flush: emit everything."""
+        out = []
+        while self.pending:
+            pf = self.pending[0]
+            if not flush and any(self._waits_for(s, pf.t_ns, pf.wall, wall) for s in self.sensors):
+                break
+            self.pending.popleft()
+            out.append(self._make(pf, motion))
+        self._prune()
+        return out
+
+    def _make(self, pf: _Pending, motion: tuple[np.ndarray, np.ndarray] | None) -> FusedFrame:
+        win = self.p.window_ms * 1e6
+        pts, scs, sof = [], [], []
+        used: dict[str, int] = {}
+        acks: dict[str, int] = {}
+        for k, s in enumerate(self.sensors):
+            q = self.scans[s]
+            best = None
+            for sp in q:
+                if sp.t_ns <= pf.t_ns:
+                    acks[s] = max(acks.get(s, -1), sp.seq)
+                d = abs(sp.t_ns - pf.t_ns)
+                if d <= win and (best is None or d < abs(best.t_ns - pf.t_ns)):
+                    best = sp
+            if s == self.reference:
+                best = next((sp for sp in q if sp.t_ns == pf.t_ns and sp.seq == pf.seq), best)
+            if best is None:
+                continue
+            used[s] = best.seq
+            p = best.points
+            if len(p) and motion is not None and self.p.compensate and best.t_ns != pf.t_ns:
+                p = compensate(p, (pf.t_ns - best.t_ns) * 1e-9, motion[0], motion[1], self.p.compensate_radius_m)
+            pts.append(p)
+            scs.append(best.scores)
+            sof.append(np.full(len(p), k, dtype=np.int32))
+        self.frames += 1
+        self.emitted_t = max(self.emitted_t, pf.t_ns)
+        if pts:
+            points, scores, sensor_of = np.concatenate(pts), np.concatenate(scs), np.concatenate(sof)
+        else:
+            points, scores, sensor_of = np.zeros((0, 2)), np.zeros(0, np.float32), np.zeros(0, np.int32)
+        return FusedFrame(self.frames - 1, pf.t_ns, pf.seq, points, scores, sensor_of, self.sensors, used, acks)
+
+    def _prune(self) -> None:
+        # keep what a pending frame may still need, and keep_ms of history at least
+        horizon = self.pending[0].t_ns if self.pending else self.emitted_t
+        cut = horizon - max(self.p.window_ms, self.p.keep_ms) * 1e6
+        for q in self.scans.values():
+            while len(q) > 1 and q[0].t_ns < cut:
+                q.popleft()
+
+
+def compensate(points: np.ndarray, dt_s: float, track_xy: np.ndarray, track_v: np.ndarray, radius: float) -> np.ndarray:
+    """Move points seen dt_s before the frame by the velocity of the nearest tracked person.
+
+    track_xy are positions at the frame time; a point of a person was at about
+    track_xy - v * dt_s when it was measured, so the nearest test uses that position.
+    """
+    if len(track_xy) == 0 or len(points) == 0 or dt_s == 0:
+        return points
+    txy = np.asarray(track_xy, dtype=np.float64).reshape(-1, 2)
+    tv = np.asarray(track_v, dtype=np.float64).reshape(-1, 2)
+    then = txy - tv * dt_s
+    d = np.hypot(*(points[:, None, :] - then[None, :, :]).transpose(2, 0, 1))
+    j = np.argmin(d, axis=1)
+    near = d[np.arange(len(points)), j] <= radius
+    out = points.copy()
+    out[near] += tv[j[near]] * dt_s
+    return out

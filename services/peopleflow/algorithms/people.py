@@ -1,0 +1,158 @@
+"""The two clustering levels of the crossroads paper (pure).
+
+Level 1, legs: mean shift of the fused foreground points with a leg-sized bandwidth.
+Level 2, people: a RESTRICTED mean shift of the leg centres with a person-sized
+bandwidth: a person has one leg (the other hidden, or both legs seen as one blob) or
+two, so a mode that gathers more than two legs is split into pairs (nearest legs first),
+and two legs farther apart than a stride are two people.
+
+`group_legs(..., priors=...)` is the tracker's group separation: people walking side by
+side have legs closer to the neighbour's than a stride, so with predicted track
+positions each track first takes (at most two of) the legs near its prediction and
+only the rest are grouped by mean shift.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from .meanshift import mean_shift
+
+
+@dataclass(frozen=True)
+class ClusterParams:
+    leg_bandwidth_m: float = 0.15  # level 1 kernel radius
+    person_bandwidth_m: float = 0.40  # level 2 kernel radius
+    max_leg_distance_m: float = 0.65  # two legs farther apart are two people
+    min_leg_points: int = 2  # leg clusters with fewer points are dropped
+    one_leg_score: float = 0.6  # score of a person seen with one leg (x mean point score)
+    two_leg_score: float = 1.0
+    prior_gate_m: float = 0.45  # group separation: a leg within this of a prediction joins it
+
+
+@dataclass
+class Leg:
+    x: float
+    y: float
+    n: int  # points
+    score: float  # mean point score
+    sensors: frozenset[str] = frozenset()
+
+
+@dataclass
+class Person:
+    x: float
+    y: float
+    score: float
+    legs: list[tuple[float, float]] = field(default_factory=list)
+    sensors: frozenset[str] = frozenset()
+    prior: int = -1  # index of the prior (track) that claimed these legs, -1 none
+
+
+def cluster_legs(
+    points: np.ndarray, scores: np.ndarray | None = None, sensor_of: np.ndarray | None = None,
+    sensor_names: tuple[str, ...] = (), p: ClusterParams | None = None,
+) -> list[Leg]:
+    """Level 1: leg clusters of the fused points (site frame)."""
+    p = p or ClusterParams()
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if len(pts) == 0:
+        return []
+    sc = np.ones(len(pts)) if scores is None else np.asarray(scores, dtype=np.float64)
+    labels, _ = mean_shift(pts, p.leg_bandwidth_m)
+    k = int(labels.max()) + 1
+    n = np.bincount(labels, minlength=k)
+    cx = np.bincount(labels, pts[:, 0], minlength=k)
+    cy = np.bincount(labels, pts[:, 1], minlength=k)
+    ss = np.bincount(labels, sc, minlength=k)
+    legs = []
+    for i in np.flatnonzero(n >= p.min_leg_points):
+        sensors: frozenset[str] = frozenset()
+        if sensor_of is not None and sensor_names:
+            sensors = frozenset(sensor_names[j] for j in np.unique(sensor_of[labels == i]))
+        legs.append(Leg(cx[i] / n[i], cy[i] / n[i], int(n[i]), ss[i] / n[i], sensors))
+    return legs
+
+
+def _split_group(idx: list[int], xy: np.ndarray, max_d: float) -> list[list[int]]:
+    """At most two legs per person: nearest pairs first, the rest alone."""
+    if len(idx) == 1:
+        return [idx]
+    if len(idx) == 2:
+        a, b = idx
+        return [idx] if np.hypot(*(xy[a] - xy[b])) <= max_d else [[a], [b]]
+    sub = xy[idx]
+    d = np.hypot(*(sub[:, None, :] - sub[None, :, :]).transpose(2, 0, 1))
+    iu, ju = np.triu_indices(len(idx), 1)
+    order = np.argsort(d[iu, ju], kind="stable")
+    used = np.zeros(len(idx), dtype=bool)
+    out = []
+    for o in order:
+        i, j = iu[o], ju[o]
+        if d[i, j] > max_d:
+            break
+        if not used[i] and not used[j]:
+            used[i] = used[j] = True
+            out.append([idx[i], idx[j]])
+    out.extend([[idx[i]] for i in np.flatnonzero(~used)])
+    return out
+
+
+def _person(legs: list[Leg], members: list[int], p: ClusterParams, prior: int = -1) -> Person:
+    ls = [legs[i] for i in members]
+    x = float(np.mean([lg.x for lg in ls]))
+    y = float(np.mean([lg.y for lg in ls]))
+    base = p.two_leg_score if len(ls) >= 2 else p.one_leg_score
+    score = base * float(np.mean([lg.score for lg in ls]))
+    sensors = frozenset().union(*[lg.sensors for lg in ls])
+    return Person(x, y, score, [(lg.x, lg.y) for lg in ls], sensors, prior)
+
+
+def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarray | None = None) -> list[Person]:
+    """Level 2: legs into people of one or two legs (optionally guided by track predictions)."""
+    p = p or ClusterParams()
+    if not legs:
+        return []
+    xy = np.array([[lg.x, lg.y] for lg in legs])
+    people: list[Person] = []
+    free = np.ones(len(legs), dtype=bool)
+    if priors is not None and len(priors):
+        pr = np.asarray(priors, dtype=np.float64).reshape(-1, 2)
+        # each prior has two slots; a slot takes one leg within the gate
+        slots = np.repeat(pr, 2, axis=0)
+        cost = np.hypot(*(xy[:, None, :] - slots[None, :, :]).transpose(2, 0, 1))
+        big = 1e6
+        c = np.where(cost <= p.prior_gate_m, cost, big)
+        # the second slot costs a bit more so one leg goes to the nearest prior first
+        c[:, 1::2] += np.where(c[:, 1::2] < big, 0.05, 0.0)
+        rows, cols = linear_sum_assignment(c)
+        claimed: dict[int, list[int]] = {}
+        for r, s in zip(rows, cols, strict=True):
+            if c[r, s] < big:
+                claimed.setdefault(s // 2, []).append(int(r))
+        for t, members in sorted(claimed.items()):
+            members.sort(key=lambda i, t=t: float(np.hypot(*(xy[i] - pr[t]))))
+            for grp in _split_group(members, xy, p.max_leg_distance_m):
+                people.append(_person(legs, grp, p, prior=t))
+                free[grp] = False
+                break  # the rest (a far second leg) goes back to the free pool
+    rest = np.flatnonzero(free)
+    if len(rest):
+        labels, _ = mean_shift(xy[rest], p.person_bandwidth_m)
+        for lab in np.unique(labels):
+            members = [int(i) for i in rest[labels == lab]]
+            for grp in _split_group(members, xy, p.max_leg_distance_m):
+                people.append(_person(legs, grp, p))
+    return people
+
+
+def detect_people(
+    points: np.ndarray, scores: np.ndarray | None = None, sensor_of: np.ndarray | None = None,
+    sensor_names: tuple[str, ...] = (), p: ClusterParams | None = None,
+) -> list[Person]:
+    """Both levels: fused points to people."""
+    p = p or ClusterParams()
+    return group_legs(cluster_legs(points, scores, sensor_of, sensor_names, p), p)

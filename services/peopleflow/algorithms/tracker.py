@@ -1,0 +1,359 @@
+"""Multi-person tracker (pure): Hungarian assignment, constant-velocity Kalman filters.
+
+Per fused frame (`Tracker.step(t_ns, people)`):
+
+1. Predict every track to the frame time (constant velocity; while a track coasts
+   unseen its velocity decays with `coast_decay_s`, because people who vanish behind
+   others mostly keep walking but the longer they are gone the less we know).
+2. Group separation: the frame's legs are regrouped with the predictions of the tracks
+   as priors (people.group_legs): each recently seen track takes at most two legs near
+   its prediction, so two people walking side by side stay two detections.
+3. Assignment in two stages with scipy's linear_sum_assignment: first the recently
+   seen tracks (distance gate `gate_m`), then the coasting ones against what is left,
+   with a gate that grows with the time unseen (`gate_growth_mps`, up to `max_gate_m`).
+   That second stage is the gap closing: a person hidden for a second or two who
+   reappears near the prediction keeps the id.
+4. Births from unassigned detections (not on top of an existing track), confirmation
+   after `confirm_hits` hits and `confirm_age_s` of life, deletion of tentative tracks
+   unseen for `tentative_unseen_s` and of confirmed ones unseen for `delete_unseen_s`;
+   duplicate tracks on one person are merged (the younger goes).
+5. Motion state with hysteresis: `stop` while the speed (least-squares slope of the
+   detections over the last `speed_window_s`, robust to the gait's sway) stays below
+   `stop_speed` for `state_hold_s`, `walk` once it is above `walk_speed` as long.
+6. Heading: the direction of motion while walking; while standing, the normal of the
+   line through the two legs (the paper's two-legged pose), the one of the two normals
+   closer to the previous heading; smoothed on the circle.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from .people import ClusterParams, Leg, Person, group_legs
+
+BIG = 1e6
+
+
+@dataclass(frozen=True)
+class TrackerParams:
+    gate_m: float = 0.7
+    gate_growth_mps: float = 1.0
+    max_gate_m: float = 1.8
+    recent_s: float = 0.25  # tracks seen this recently take part in the first stage
+    confirm_hits: int = 4
+    confirm_age_s: float = 0.3
+    tentative_unseen_s: float = 0.3
+    delete_unseen_s: float = 2.5
+    report_unseen_s: float = 1.5  # confirmed tracks unseen longer than this are not reported
+    coast_decay_s: float = 2.0
+    birth_min_score: float = 0.3
+    birth_clearance_m: float = 0.45  # no birth this close to an existing track
+    merge_m: float = 0.25  # two tracks this close for merge_s are one person
+    merge_s: float = 0.6
+    q_accel: float = 3.0  # white-acceleration process noise, m^2/s^3
+    r_meas_m: float = 0.08
+    init_speed_std: float = 1.0
+    stop_speed: float = 0.20
+    walk_speed: float = 0.35
+    state_hold_s: float = 0.3
+    speed_window_s: float = 0.8
+    heading_smooth: float = 0.3  # weight of a new heading measurement
+    regroup: bool = True
+
+
+@dataclass
+class TrackOut:
+    """What the tracker reports of one track in one frame."""
+
+    id: int
+    x: float
+    y: float
+    vx: float
+    vy: float
+    heading: float
+    state: str
+    coasting: bool
+    age: int
+    hits: int
+    legs: list[tuple[float, float]]
+    first_ns: int
+    first_x: float
+    first_y: float
+    last_ns: int
+    last_x: float
+    last_y: float
+
+
+@dataclass
+class _Track:
+    id: int
+    x: np.ndarray  # [px, py, vx, vy]
+    P: np.ndarray
+    first_t: float
+    first_xy: tuple[float, float]
+    last_t: float
+    last_xy: tuple[float, float]
+    hits: int = 1
+    frames: int = 1
+    confirmed: bool = False
+    state: str = "stop"
+    state_since: float = 0.0  # when the speed last crossed to the other side of the hysteresis
+    heading: float = 0.0
+    heading_known: bool = False
+    legs: list[tuple[float, float]] = field(default_factory=list)
+    hist: deque = field(default_factory=lambda: deque(maxlen=64))
+    near_since: float | None = None  # merge bookkeeping
+    seen_now: bool = False
+
+    def unseen(self, t: float) -> float:
+        return t - self.last_t
+
+
+class Tracker:
+    def __init__(self, params: TrackerParams | None = None, cluster: ClusterParams | None = None):
+        self.p = params or TrackerParams()
+        self.cp = cluster or ClusterParams()
+        self.tracks: list[_Track] = []
+        self.next_id = 1
+        self.t: float | None = None
+        self.t0_ns: int | None = None
+        self.frame = 0
+
+    # --- time: seconds since the first frame, so float64 keeps microseconds ---
+    def _sec(self, t_ns: int) -> float:
+        if self.t0_ns is None:
+            self.t0_ns = int(t_ns)
+        return (int(t_ns) - self.t0_ns) * 1e-9
+
+    def _ns(self, t: float) -> int:
+        assert self.t0_ns is not None
+        return self.t0_ns + int(round(t * 1e9))
+
+    def _predict(self, tr: _Track, dt: float) -> None:
+        if dt <= 0:
+            return
+        p = self.p
+        F = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64)
+        q = p.q_accel
+        Q = q * np.array(
+            [[dt**3 / 3, 0, dt**2 / 2, 0], [0, dt**3 / 3, 0, dt**2 / 2], [dt**2 / 2, 0, dt, 0], [0, dt**2 / 2, 0, dt]]
+        )
+        tr.x = F @ tr.x
+        tr.P = F @ tr.P @ F.T + Q
+        unseen = self.t - tr.last_t if self.t is not None else 0.0
+        if unseen > 0.3 and p.coast_decay_s > 0:
+            tr.x[2:] *= math.exp(-dt / p.coast_decay_s)
+
+    def _update(self, tr: _Track, z: np.ndarray) -> None:
+        r2 = self.p.r_meas_m**2
+        H = np.array([[1, 0, 0, 0], [0, 1, 0, 0]], dtype=np.float64)
+        S = H @ tr.P @ H.T + r2 * np.eye(2)
+        K = tr.P @ H.T @ np.linalg.inv(S)
+        tr.x = tr.x + K @ (z - H @ tr.x)
+        tr.P = (np.eye(4) - K @ H) @ tr.P
+
+    def _new(self, person: Person, t: float) -> _Track:
+        p = self.p
+        P = np.diag([p.r_meas_m**2, p.r_meas_m**2, p.init_speed_std**2, p.init_speed_std**2])
+        tr = _Track(0, np.array([person.x, person.y, 0.0, 0.0]), P, t, (person.x, person.y), t, (person.x, person.y))
+        tr.legs = list(person.legs)
+        tr.hist.append((t, person.x, person.y))
+        tr.state_since = t
+        tr.seen_now = True
+        return tr
+
+    def _speed(self, tr: _Track) -> float:
+        """Least-squares speed of the detections over the last window (robust to gait sway)."""
+        h = [e for e in tr.hist if e[0] >= tr.last_t - self.p.speed_window_s]
+        if len(h) < 3 or h[-1][0] - h[0][0] < 0.25 * self.p.speed_window_s:
+            return float(math.hypot(tr.x[2], tr.x[3]))
+        a = np.array(h)
+        tt = a[:, 0] - a[:, 0].mean()
+        den = float((tt * tt).sum())
+        if den <= 0:
+            return 0.0
+        vx = float((tt * (a[:, 1] - a[:, 1].mean())).sum() / den)
+        vy = float((tt * (a[:, 2] - a[:, 2].mean())).sum() / den)
+        return math.hypot(vx, vy)
+
+    def _motion_state(self, tr: _Track, t: float, first: bool) -> None:
+        p = self.p
+        v = self._speed(tr)
+        if first:
+            tr.state = "walk" if v > 0.5 * (p.stop_speed + p.walk_speed) else "stop"
+            tr.state_since = t
+            return
+        if tr.state == "walk":
+            crossing = v < p.stop_speed
+        else:
+            crossing = v > p.walk_speed
+        if not crossing:
+            tr.state_since = t
+        elif t - tr.state_since >= p.state_hold_s:
+            tr.state = "stop" if tr.state == "walk" else "walk"
+            tr.state_since = t
+
+    def _heading(self, tr: _Track) -> None:
+        p = self.p
+        vx, vy = tr.x[2], tr.x[3]
+        meas = None
+        if tr.state == "walk" and math.hypot(vx, vy) > p.stop_speed:
+            meas = math.atan2(vy, vx)
+        elif len(tr.legs) == 2:
+            (ax, ay), (bx, by) = tr.legs
+            lx, ly = bx - ax, by - ay
+            if math.hypot(lx, ly) > 0.08:
+                n1 = math.atan2(lx, -ly)  # one normal of the leg line; the other is n1 + pi
+                if tr.heading_known and abs(_wrap(n1 - tr.heading)) > math.pi / 2:
+                    n1 = _wrap(n1 + math.pi)
+                meas = n1 if tr.heading_known else None  # a lone leg pair says nothing of front/back
+        if meas is None:
+            return
+        if not tr.heading_known:
+            tr.heading, tr.heading_known = meas, True
+        else:
+            a = p.heading_smooth if tr.state == "stop" else max(p.heading_smooth, 0.5)
+            tr.heading = _wrap(tr.heading + a * _wrap(meas - tr.heading))
+
+    def _assign(self, tracks: list[_Track], dets: list[Person], det_idx: list[int], gates: np.ndarray, prior_bonus: bool) -> list[tuple[int, int]]:
+        if not tracks or not det_idx:
+            return []
+        pred = np.array([tr.x[:2] for tr in tracks])
+        dxy = np.array([[dets[j].x, dets[j].y] for j in det_idx])
+        cost = np.hypot(*(pred[:, None, :] - dxy[None, :, :]).transpose(2, 0, 1))
+        if prior_bonus:
+            ids = {tr.id: i for i, tr in enumerate(tracks)}
+            for jj, j in enumerate(det_idx):
+                i = ids.get(dets[j].prior, None)
+                if i is not None:
+                    cost[i, jj] *= 0.5
+        c = np.where(cost <= gates[:, None], cost, BIG)
+        rows, cols = linear_sum_assignment(c)
+        return [(int(r), det_idx[int(k)]) for r, k in zip(rows, cols, strict=True) if c[r, k] < BIG]
+
+    def step(self, t_ns: int, people: list[Person]) -> tuple[list[TrackOut], list[TrackOut]]:
+        """Advance to a frame; returns (reported confirmed tracks, tracks deleted now)."""
+        p = self.p
+        t = self._sec(t_ns)
+        dt = 0.0 if self.t is None else t - self.t
+        self.t = t
+        self.frame += 1
+        for tr in self.tracks:
+            self._predict(tr, dt)
+            tr.seen_now = False
+        dets = list(people)
+        if p.regroup and dets:
+            priors = [tr for tr in self.tracks if tr.unseen(t) <= p.recent_s + dt and (tr.confirmed or tr.hits >= 2)]
+            legs = [Leg(x, y, 1, d.score, d.sensors) for d in dets for (x, y) in (d.legs or [(d.x, d.y)])]
+            if priors and legs:
+                dets = group_legs(legs, self.cp, np.array([tr.x[:2] for tr in priors]))
+                for d in dets:
+                    if d.prior >= 0:
+                        d.prior = priors[d.prior].id
+        # stage 1: recently seen tracks
+        recent = [tr for tr in self.tracks if tr.unseen(t) <= p.recent_s + dt]
+        gates = np.array([p.gate_m for _ in recent])
+        matches = self._assign(recent, dets, list(range(len(dets))), gates, True)
+        used = set()
+        for i, j in matches:
+            self._hit(recent[i], dets[j], t)
+            used.add(j)
+        # stage 2: coasting tracks, gap closing with a gate growing with the time unseen
+        coasting = [tr for tr in self.tracks if not tr.seen_now]
+        left = [j for j in range(len(dets)) if j not in used]
+        gates = np.array([min(p.gate_m + p.gate_growth_mps * tr.unseen(t), p.max_gate_m) for tr in coasting])
+        for i, j in self._assign(coasting, dets, left, gates, False):
+            self._hit(coasting[i], dets[j], t)
+            used.add(j)
+        # births
+        for j, d in enumerate(dets):
+            if j in used or d.score < p.birth_min_score:
+                continue
+            if any(math.hypot(tr.x[0] - d.x, tr.x[1] - d.y) < p.birth_clearance_m for tr in self.tracks):
+                continue
+            born = self._new(d, t)
+            born.id = self.next_id
+            self.next_id += 1
+            born.frames = 0
+            self.tracks.append(born)
+        # confirmation, state, heading
+        for tr in self.tracks:
+            tr.frames += 1
+            if tr.frames == 1:
+                continue  # born this frame
+            if tr.confirmed:
+                self._motion_state(tr, t, first=False)
+            if tr.seen_now:
+                self._heading(tr)
+            if not tr.confirmed and tr.hits >= p.confirm_hits and t - tr.first_t >= p.confirm_age_s:
+                tr.confirmed = True
+                self._motion_state(tr, t, first=True)
+                if not tr.heading_known and math.hypot(tr.x[2], tr.x[3]) > 0.1:
+                    tr.heading, tr.heading_known = math.atan2(tr.x[3], tr.x[2]), True
+        self._merge(t)
+        ended: list[TrackOut] = []
+        keep = []
+        for tr in self.tracks:
+            limit = p.delete_unseen_s if tr.confirmed else p.tentative_unseen_s
+            if tr.unseen(t) > limit:
+                if tr.confirmed:
+                    ended.append(self._out(tr, t))
+                continue
+            keep.append(tr)
+        self.tracks = keep
+        out = [self._out(tr, t) for tr in self.tracks if tr.confirmed and tr.unseen(t) <= p.report_unseen_s]
+        return out, ended
+
+    def _hit(self, tr: _Track, d: Person, t: float) -> None:
+        self._update(tr, np.array([d.x, d.y]))
+        tr.hits += 1
+        tr.last_t = t
+        tr.last_xy = (d.x, d.y)
+        tr.legs = list(d.legs)
+        tr.hist.append((t, d.x, d.y))
+        tr.seen_now = True
+
+    def _merge(self, t: float) -> None:
+        """Two confirmed tracks on one person: keep the older (smaller id), drop the younger."""
+        p = self.p
+        conf = [tr for tr in self.tracks if tr.confirmed]
+        drop = set()
+        for a in range(len(conf)):
+            for b in range(a + 1, len(conf)):
+                ta, tb = conf[a], conf[b]
+                close = math.hypot(ta.x[0] - tb.x[0], ta.x[1] - tb.x[1]) < p.merge_m
+                young = tb if tb.first_t > ta.first_t else ta
+                if close:
+                    if young.near_since is None:
+                        young.near_since = t
+                    elif t - young.near_since >= p.merge_s:
+                        drop.add(id(young))
+                elif young.near_since is not None:
+                    young.near_since = None
+        if drop:
+            self.tracks = [tr for tr in self.tracks if id(tr) not in drop]
+
+    def _out(self, tr: _Track, t: float) -> TrackOut:
+        return TrackOut(
+            id=tr.id, x=float(tr.x[0]), y=float(tr.x[1]), vx=float(tr.x[2]), vy=float(tr.x[3]),
+            heading=float(tr.heading if tr.heading_known else math.atan2(tr.x[3], tr.x[2])),
+            state=tr.state, coasting=not tr.seen_now, age=tr.frames, hits=tr.hits, legs=list(tr.legs),
+            first_ns=self._ns(tr.first_t), first_x=tr.first_xy[0], first_y=tr.first_xy[1],
+            last_ns=self._ns(tr.last_t), last_x=tr.last_xy[0], last_y=tr.last_xy[1],
+        )
+
+    def flush(self) -> list[TrackOut]:
+        """End of input: every confirmed track ends (as deleted now)."""
+        t = self.t or 0.0
+        ended = [self._out(tr, t) for tr in self.tracks if tr.confirmed]
+        self.tracks = []
+        return ended
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
