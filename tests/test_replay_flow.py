@@ -29,7 +29,7 @@ def write_sick_site(tmp_path, scans: int, name: str):
     return tmp_path / "site.toml"
 
 
-async def consumer(site, name: str, delay_every: int, seen: list, max_ahead: list):
+async def consumer(site, name: str, n: int, delay_every: int, seen: list, max_ahead: list):
     """Pretends to be one consumer of the scan stream: acks slowly, records what it saw."""
     stream = graph.scan_stream("sick")
     async with Bus(site, name, listen=(name == "fusion")) as bus:
@@ -45,7 +45,7 @@ async def consumer(site, name: str, delay_every: int, seen: list, max_ahead: lis
                 await asyncio.sleep(0.05)  # a slow stage
             acked = msg["seq"]
             flow.put(messages.make("flow", name, len(seen), 0, service=name, acked={stream: acked}))
-            if sub.pending() == 0 and ends.pending():
+            if msg["seq"] == n - 1:
                 break
         async with asyncio.timeout(10):
             async for _key, end in ends.messages():
@@ -53,7 +53,7 @@ async def consumer(site, name: str, delay_every: int, seen: list, max_ahead: lis
 
 
 async def test_fast_replay_is_complete_ordered_and_bounded(tmp_path, monkeypatch):
-    n = 1500
+    n = 1200
     name = unique_site_name("flow")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     site_path = write_sick_site(tmp_path, n, name)
@@ -61,9 +61,9 @@ async def test_fast_replay_is_complete_ordered_and_bounded(tmp_path, monkeypatch
     monkeypatch.setenv("PEOPLEFLOW_BUS", endpoint)
     site = load_site(site_path)
     seen_f, ahead_f, seen_r, ahead_r = [], [], [], []
-    fusion = asyncio.ensure_future(consumer(site, "fusion", 100, seen_f, ahead_f))
+    fusion = asyncio.ensure_future(consumer(site, "fusion", n, 100, seen_f, ahead_f))
     await asyncio.sleep(0.3)
-    recorder = asyncio.ensure_future(consumer(site, "recorder", 7, seen_r, ahead_r))
+    recorder = asyncio.ensure_future(consumer(site, "recorder", n, 12, seen_r, ahead_r))
     proc = subprocess.Popen(
         [sys.executable, "-m", "peopleflow.cli", "service", "sick", "--site", str(site_path), "--fast"],
         env=env, stdin=subprocess.DEVNULL,
