@@ -353,7 +353,9 @@ def _msgs(store):
     return ts, ts.types
 
 
-def write_bag(path: Path, kind: str, scans: list[tuple[int, int, list[float]]], odom: bool = True) -> None:
+def write_bag(
+    path: Path, kind: str, scans: list[tuple[int, int, list[float]]], odom: bool = True, tf: bool = True
+) -> None:
     """kind: ros1 | sqlite3 | mcap. scans: (record time ns, header stamp ns, ranges)."""
     from rosbags.typesys import Stores
 
@@ -371,7 +373,7 @@ def write_bag(path: Path, kind: str, scans: list[tuple[int, int, list[float]]], 
     def q(yaw: float):
         return Q(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
 
-    def tf(parent: str, child: str, x: float, y: float, yaw: float, ns: int):
+    def tf_(parent: str, child: str, x: float, y: float, yaw: float, ns: int):
         return T["geometry_msgs/msg/TransformStamped"](
             header=header(ns, parent), child_frame_id=child,
             transform=T["geometry_msgs/msg/Transform"](translation=V3(x=x, y=y, z=0.3), rotation=q(yaw)),
@@ -398,11 +400,12 @@ def write_bag(path: Path, kind: str, scans: list[tuple[int, int, list[float]]], 
             msgs.append(("/odom", "nav_msgs/msg/Odometry", rec_ns + 1, o))
     TFM = T["tf2_msgs/msg/TFMessage"]
     t0 = scans[0][0]
-    msgs.append(("/tf_static", "tf2_msgs/msg/TFMessage", t0, TFM(transforms=[tf("base_link", "mount", 0.5, 0.0, 0.0, t0)])))
-    for k in range(3):  # a constant /tf (static in ROS 1 style) and a moving one
+    for k in range(3 if tf else 0):  # a constant /tf (static in ROS 1 style) and a moving one
         msgs.append(("/tf", "tf2_msgs/msg/TFMessage", t0 + k,
-                     TFM(transforms=[tf("/mount", "/laser", 0.0, 0.2, math.pi / 2, t0 + k),
-                                     tf("odom", "base_link", 0.1 * k, 0.0, 0.0, t0 + k)])))
+                     TFM(transforms=[tf_("/mount", "/laser", 0.0, 0.2, math.pi / 2, t0 + k),
+                                     tf_("odom", "base_link", 0.1 * k, 0.0, 0.0, t0 + k)])))
+    if tf:
+        msgs.append(("/tf_static", "tf2_msgs/msg/TFMessage", t0, TFM(transforms=[tf_("base_link", "mount", 0.5, 0.0, 0.0, t0)])))
     msgs.sort(key=lambda m: m[2])
     if ros1:
         from rosbags.rosbag1 import Writer
@@ -488,6 +491,13 @@ def test_rosbag_reorders_header_jitter_and_reports(tmp_path: Path) -> None:
         f"{path}:7: time stamp goes backwards by 1000.000 ms (line 4); scan skipped",
     ]
     assert stats.backwards == 3 and stats.scans == 6
+
+
+def test_rosbag_without_tf_has_no_static_pose(tmp_path: Path) -> None:
+    path = tmp_path / "notf.bag"
+    write_bag(path, "ros1", [(BASE, BASE, [1.0] * 5)], tf=False)
+    assert rosbag.static_transforms(path) == {}
+    assert rosbag.laser_static_pose(path, "/scan") is None
 
 
 def test_rosbag_missing_topic_is_one_line_error(tmp_path: Path) -> None:

@@ -101,7 +101,7 @@ def read_carmen(
             if not head.strip():
                 st.empty += 1
                 continue
-            if head.startswith("PARAM robot_front_laser_max"):
+            if line.startswith("PARAM robot_front_laser_max "):
                 try:
                     flaser_max = float(line.split()[2])
                 except (IndexError, ValueError):

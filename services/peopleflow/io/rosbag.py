@@ -179,6 +179,8 @@ def read_transforms(path: str | Path) -> Iterator[tuple[int, Transform, bool]]:
     """Every transform of /tf_static and /tf as (header stamp ns, Transform, from_tf_static)."""
     with _reader(path) as r:
         conns = [c for c in r.connections if c.topic in TF_TOPICS and c.msgtype == TFMESSAGE]
+        if not conns:  # messages(connections=[]) would mean every message of the bag
+            return
         for conn, _t, raw in r.messages(connections=conns):
             try:
                 msg = r.deserialize(raw, conn.msgtype)
