@@ -1,0 +1,71 @@
+"""`peopleflow simulate SITE_OR_PRESET --duration S --out DIR`: simulated logs, site file, truth.
+
+SITE_OR_PRESET is a preset name (hall, corridor, room) or a site TOML whose sensors have
+`source = "sim"` (see `peopleflow.sim.sitefile`). Writes DIR/site.toml, DIR/logs/ in the
+contract's log formats and DIR/truth/ (tracks, events, legs, true poses and clock offsets).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from ..config import SiteError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("site", metavar="SITE_OR_PRESET", help="preset name (hall, corridor, room) or a site TOML with sim sensors")
+    parser.add_argument("--duration", type=float, default=60.0, metavar="S", help="simulated seconds (default 60)")
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--ts-form", choices=("epoch", "iso"), default=None, help="log time stamps: epoch ms or ISO-8601 (default epoch)")
+    parser.add_argument("--log-form", choices=("raw", "preprocessed"), default=None, help="log line form (default raw)")
+    parser.add_argument("--crowd", type=float, default=None, metavar="X", help="factor on the arrival rate (default 1)")
+    parser.add_argument("--include-poses", action="store_true", help="write every sensor's true pose into site.toml")
+    parser.add_argument("--hokuyo-offset-ms", type=float, default=None, metavar="MS",
+                        help="clock offset of the presets' Hokuyo (default 25364): t_ref = t_hokuyo + MS")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+def main(args: argparse.Namespace) -> int:
+    from ..sim import presets
+    from ..sim.sitefile import scenario_from_site
+    from ..sim.writer import write_scenario
+
+    if args.duration <= 0:
+        print(f"peopleflow simulate: --duration must be positive, got {args.duration:g}", file=sys.stderr)
+        return 2
+    overrides = {}
+    if args.crowd is not None:
+        if args.crowd < 0:
+            print(f"peopleflow simulate: --crowd must be >= 0, got {args.crowd:g}", file=sys.stderr)
+            return 2
+        overrides["crowd"] = args.crowd
+    if args.site in presets.NAMES:
+        if args.hokuyo_offset_ms is not None:
+            overrides["time_offsets"] = {"hokuyo": args.hokuyo_offset_ms}
+        scenario = presets.get(args.site, **overrides)
+    elif args.site.endswith(".toml") or Path(args.site).exists():
+        scenario = scenario_from_site(Path(args.site), crowd=overrides.get("crowd"))
+    else:
+        raise SiteError(f"{args.site}: neither a preset ({', '.join(presets.NAMES)}) nor a site file")
+
+    start = time.monotonic()
+    last = [0.0]
+
+    def progress(t_s: float) -> None:
+        now = time.monotonic()
+        if not args.quiet and now - last[0] > 1.0:
+            last[0] = now
+            print(f"\rsimulating {scenario.name}: {t_s:7.1f} / {args.duration:g} s", end="", file=sys.stderr)
+
+    site = write_scenario(scenario, args.duration, args.out, seed=args.seed, ts_form=args.ts_form,
+                          log_form=args.log_form, include_poses=args.include_poses, progress=progress)
+    wall = time.monotonic() - start
+    if not args.quiet:
+        print("\r", end="", file=sys.stderr)
+    print(f"simulated {scenario.name}: {args.duration:g} s of {len(scenario.sensors)} sensor(s) in {wall:.1f} s "
+          f"-> {site} (truth in {Path(args.out) / 'truth'})")
+    return 0

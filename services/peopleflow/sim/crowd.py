@@ -1,0 +1,410 @@
+"""Simulated people: arrivals through portals, routes, groups, stops and a two-leg gait.
+
+`Crowd(scenario, rng)` holds every person present as struct-of-arrays (numpy) so one
+`advance(t)` moves everyone at once. Model, in short:
+
+- Arrivals: a Poisson process of `arrivals_per_min` groups; a group (size 1, or 2-3 with
+  `group_prob`) appears at a portal's spawn point and picks another portal to leave by.
+- Route of a group's leader: own mouth -> optional via point on the walkable floor ->
+  optional stop (a favoured spot or a random floor point, `stop_s` seconds) -> target mouth
+  -> target spawn point, where the group disappears (exit).
+- Motion: a social-force model (goal attraction with relaxation time 0.5 s, exponential
+  repulsion from other people and from walls/obstacles). Group members keep a slot beside
+  their leader (side by side, ~0.7 m apart) and stand beside them while the leader stops.
+- Gait: each person has two leg circles (radius 0.06-0.08 m). One leg stands still while the
+  other swings from behind to `step/2` ahead of the body (smoothstep in the distance walked),
+  then they swap: legs alternate and the standing leg stays put. Step length grows with speed
+  (~0.65 m at 1.3 m/s). When a person stops, the feet settle beside each other and stay.
+- Truth state: `walk`/`stop` from the body speed with hysteresis (stop below 0.2 m/s, walk
+  above 0.35 m/s); heading is the walking direction, kept while stopped.
+
+`advance(t)` returns the truth events (enter, exit, walk, stop) it produced; `snapshot()`
+gives the rows of the truth tracks; `leg_circles()` the circles the sensors see.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import nearest_on_segments, point_in_polygon
+from .scenario import Scenario
+
+_STOP_BELOW = 0.2
+_WALK_ABOVE = 0.35
+_TAU = 0.5  # s, relaxation towards the desired velocity
+_BODY_R = 0.25  # m, personal radius for avoidance
+_HIP = 0.10  # m, half the lateral distance between the legs
+
+
+@dataclass
+class TruthEvent:
+    t_s: float  # true time (reference clock) in seconds since start
+    track_id: int
+    event: str  # enter | exit | walk | stop
+    x: float
+    y: float
+    angle: float
+    portal: str = ""
+
+
+def _step_length(speed):
+    """Step length (m) grows with walking speed: ~0.65 m at 1.3 m/s."""
+    return np.clip(0.3 + 0.27 * np.asarray(speed, dtype=np.float64), 0.3, 0.75)
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+class Crowd:
+    """Everyone present in the scene, advanced in time by `advance(t_s)`."""
+
+    def __init__(self, scenario: Scenario, rng: np.random.Generator, start_s: float = 0.0) -> None:
+        self.sc = scenario
+        self.rng = rng
+        self.t = start_s
+        self.next_id = 1
+        self.obstacles = scenario.world.obstacle_segments()
+        self.n = 0
+        cap = 16
+        self._alloc(cap)
+        self.routes: list[list[tuple[float, float, float]]] = []  # per slot: (x, y, dwell_s)
+        self.exit_portal: list[str] = []
+        rate = scenario.arrivals_per_min / 60.0
+        self.rate = rate
+        self.next_arrival = start_s + (rng.exponential(1.0 / rate) if rate > 0 else math.inf)
+        self._weights = np.array([p.weight for p in scenario.portals], dtype=np.float64)
+
+    # ----------------------------------------------------------------- storage
+    def _alloc(self, cap: int) -> None:
+        def grow(name: str, shape: tuple[int, ...], dtype=np.float64, fill=0.0) -> None:
+            new = np.full((cap, *shape), fill, dtype=dtype)
+            old = getattr(self, name, None)
+            if old is not None:
+                new[: self.n] = old[: self.n]
+            setattr(self, name, new)
+
+        grow("pid", (), np.int64, 0)
+        grow("pos", (2,))
+        grow("vel", (2,))
+        grow("heading", ())
+        grow("v_pref", ())
+        grow("goal", (2,))
+        grow("dwell_until", (), fill=-math.inf)
+        grow("goal_since", ())  # when the current waypoint became the goal (s)
+        grow("leader", (), np.int64, -1)  # pid of the leader, -1 = leads itself
+        grow("slot", ())  # lateral offset beside the leader (m)
+        grow("feet", (2, 2))
+        grow("swing_from", (2,))
+        grow("stance", (), np.int64, 0)
+        grow("step_dist", ())
+        grow("step_len", (), fill=0.5)  # length of the current step, fixed at lift-off
+        grow("leg_r", ())
+        grow("stopped", (), bool, False)
+        self.cap = cap
+
+    def _add(self, pos, heading, v_pref, leader_pid, slot, route, exit_portal) -> int:
+        if self.n == self.cap:
+            self._alloc(self.cap * 2)
+        i = self.n
+        self.n += 1
+        pid = self.next_id
+        self.next_id += 1
+        self.pid[i] = pid
+        self.pos[i] = pos
+        self.heading[i] = heading
+        self.vel[i] = v_pref * np.array([math.cos(heading), math.sin(heading)])
+        self.v_pref[i] = v_pref
+        self.dwell_until[i] = -math.inf
+        self.goal_since[i] = self.t
+        self.leader[i] = leader_pid
+        self.slot[i] = slot
+        h = np.array([math.cos(heading), math.sin(heading)])
+        lat = np.array([-h[1], h[0]])
+        # Start mid-stride: left leg planted a little ahead, right leg swinging from behind.
+        self.feet[i, 0] = pos + lat * _HIP + h * 0.15
+        self.feet[i, 1] = pos - lat * _HIP - h * 0.15
+        self.swing_from[i] = self.feet[i, 1]
+        self.stance[i] = 0
+        self.step_dist[i] = 0.0
+        self.step_len[i] = _step_length(v_pref)
+        self.leg_r[i] = self.rng.uniform(0.06, 0.08)
+        self.stopped[i] = False
+        self.routes.append(list(route))
+        self.exit_portal.append(exit_portal)
+        self.goal[i] = route[0][:2] if route else pos
+        return i
+
+    def _remove(self, keep: np.ndarray) -> None:
+        idx = np.flatnonzero(keep)
+        for name in ("pid", "pos", "vel", "heading", "v_pref", "goal", "dwell_until", "goal_since", "leader", "slot",
+                     "feet", "swing_from", "stance", "step_dist", "step_len", "leg_r", "stopped"):
+            arr = getattr(self, name)
+            arr[: len(idx)] = arr[idx]
+        self.routes = [self.routes[i] for i in idx]
+        self.exit_portal = [self.exit_portal[i] for i in idx]
+        self.n = len(idx)
+
+    # ----------------------------------------------------------------- arrivals
+    def _random_floor_point(self) -> tuple[float, float]:
+        rects = self.sc.world.walkable
+        if not rects:
+            return (0.0, 0.0)
+        areas = np.array([(x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in rects])
+        x0, y0, x1, y1 = rects[self.rng.choice(len(rects), p=areas / areas.sum())]
+        return (float(self.rng.uniform(x0, x1)), float(self.rng.uniform(y0, y1)))
+
+    def _spawn_group(self, t: float, events: list[TruthEvent]) -> None:
+        sc = self.sc
+        rng = self.rng
+        if len(sc.portals) < 2:
+            return
+        w = self._weights / self._weights.sum()
+        a = int(rng.choice(len(sc.portals), p=w))
+        w2 = w.copy()
+        w2[a] = 0.0
+        b = int(rng.choice(len(sc.portals), p=w2 / w2.sum()))
+        pa, pb = sc.portals[a], sc.portals[b]
+        size = 1
+        if rng.random() < sc.group_prob:
+            size = 2 if rng.random() < 0.7 else 3
+        route: list[tuple[float, float, float]] = [(*pa.mouth, 0.0)]
+        if rng.random() < sc.via_prob and sc.world.walkable:
+            route.append((*self._random_floor_point(), 0.0))
+        if rng.random() < sc.stop_prob:
+            if sc.stop_spots and rng.random() < 0.5:
+                spot = np.asarray(sc.stop_spots[int(rng.integers(len(sc.stop_spots)))]) + rng.normal(0.0, 0.3, 2)
+            else:
+                spot = self._random_floor_point()
+            route.append((float(spot[0]), float(spot[1]), float(rng.uniform(*sc.stop_s))))
+        route.append((*pb.mouth, 0.0))
+        route.append((*pb.spawn, 0.0))
+        v = float(rng.uniform(*sc.walk_speed))
+        start = np.array(pa.spawn, dtype=np.float64)
+        d = np.array(route[0][:2]) - start
+        heading = math.atan2(d[1], d[0]) if np.hypot(*d) > 1e-6 else 0.0
+        lat = np.array([-math.sin(heading), math.cos(heading)])
+        slots = {1: [0.0], 2: [0.35, -0.35], 3: [0.0, 0.7, -0.7]}[size]
+        leader_pid = -1
+        for k, off in enumerate(slots):
+            pos = start + lat * off + rng.normal(0.0, 0.05, 2)
+            if k == 0:
+                i = self._add(pos, heading, v, -1, 0.0, route, pb.name)
+                leader_pid = int(self.pid[i])
+            else:
+                # Followers are stored with their offset relative to the leader.
+                i = self._add(pos, heading, v, leader_pid, off - slots[0], [], pb.name)
+            events.append(TruthEvent(t, int(self.pid[i]), "enter", float(pos[0]), float(pos[1]), heading, pa.name))
+            events.append(TruthEvent(t, int(self.pid[i]), "walk", float(pos[0]), float(pos[1]), heading))
+
+    # ----------------------------------------------------------------- dynamics
+    def advance(self, t: float) -> list[TruthEvent]:
+        """Move everyone to time t (s); returns the truth events that happened on the way."""
+        events: list[TruthEvent] = []
+        # Sub-step so that no integration step is longer than 50 ms.
+        while self.t < t - 1e-12:
+            t_next = min(t, self.t + 0.05)
+            while self.next_arrival <= t_next:
+                self._spawn_group(self.next_arrival, events)
+                self.next_arrival += self.rng.exponential(1.0 / self.rate)
+            self._step(t_next - self.t, t_next, events)
+            self.t = t_next
+        return events
+
+    def _step(self, dt: float, t: float, events: list[TruthEvent]) -> None:
+        n = self.n
+        if n == 0:
+            return
+        pos = self.pos[:n]
+        vel = self.vel[:n]
+        pid = self.pid[:n]
+        leader = self.leader[:n]
+        dwelling = self.dwell_until[:n] > t
+        slot_of = {int(p): i for i, p in enumerate(pid)}
+        lead_idx = np.array([slot_of.get(int(lp), -1) if lp >= 0 else -1 for lp in leader], dtype=np.int64)
+
+        # Leaders: follow the route; drop followers whose leader has gone (they go alone).
+        finished = np.zeros(n, dtype=bool)
+        for i in range(n):
+            if leader[i] >= 0 and lead_idx[i] < 0:
+                self.leader[i] = -1
+                exit_pt = self.routes[i][-1] if self.routes[i] else None
+                if exit_pt is None:
+                    # Walk to the leader's exit: the nearest portal spawn named like ours.
+                    p = next(p for p in self.sc.portals if p.name == self.exit_portal[i])
+                    self.routes[i] = [(*p.spawn, 0.0)]
+                self.goal[i] = self.routes[i][0][:2]
+                self.goal_since[i] = t
+        leader = self.leader[:n]
+        lead_idx = np.array([slot_of.get(int(lp), -1) if lp >= 0 else -1 for lp in leader], dtype=np.int64)
+        solo = lead_idx < 0
+        to_goal = self.goal[:n] - pos
+        dist = np.hypot(to_goal[:, 0], to_goal[:, 1])
+        for i in np.flatnonzero(solo & ~dwelling):
+            route = self.routes[i]
+            if not route:
+                finished[i] = True
+                continue
+            gx, gy, dwell = route[0]
+            tol = 0.3 if dwell > 0 else (0.35 if len(route) == 1 else 0.8)
+            waited = t - self.goal_since[i]
+            # Someone may already stand on the spot, or a crowd may block a waypoint: settle
+            # nearby after a while instead of circling around it forever.
+            if dwell > 0 and waited > 5.0 + dist[i]:
+                tol = 1.0
+            elif waited > 60.0:
+                tol = math.inf
+            if dist[i] < tol:
+                route.pop(0)
+                if dwell > 0:
+                    self.dwell_until[i] = t + dwell
+                    dwelling[i] = True
+                if not route:
+                    finished[i] = True
+                else:
+                    self.goal[i] = route[0][:2]
+                    self.goal_since[i] = t
+        to_goal = self.goal[:n] - pos
+        dist = np.maximum(np.hypot(to_goal[:, 0], to_goal[:, 1]), 1e-6)
+        # Slow down towards a stop point or the exit, walk at the preferred speed otherwise.
+        next_dwell = np.array([r[0][2] > 0 or len(r) == 1 if r else True for r in self.routes[:n]])
+        speed = np.where(next_dwell, np.minimum(self.v_pref[:n], 0.3 + dist * 0.8), self.v_pref[:n])
+        v_des = to_goal / dist[:, None] * speed[:, None]
+        v_des[dwelling] = 0.0
+
+        # Followers: a slot beside the leader, perpendicular to the leader's heading.
+        fol = np.flatnonzero(~solo)
+        if len(fol):
+            li = lead_idx[fol]
+            lh = self.heading[:n][li]
+            lat = np.column_stack([-np.sin(lh), np.cos(lh)])
+            target = pos[li] + lat * self.slot[:n][fol, None]
+            gain = 1.2
+            v_des[fol] = vel[li] + gain * (target - pos[fol])
+            sp = np.hypot(v_des[fol, 0], v_des[fol, 1])
+            cap = np.maximum(self.v_pref[:n][fol] * 1.3, 0.3)
+            v_des[fol] *= np.minimum(1.0, cap / np.maximum(sp, 1e-6))[:, None]
+            lead_dwell = dwelling[li]
+            close = np.hypot(*(target - pos[fol]).T) < 0.15
+            v_des[fol[lead_dwell & close]] = 0.0
+            dwelling[fol[lead_dwell]] |= close[lead_dwell]
+
+        force = np.zeros((n, 2))
+        if n > 1:
+            diff = pos[:, None, :] - pos[None, :, :]
+            d = np.hypot(diff[..., 0], diff[..., 1])
+            np.fill_diagonal(d, np.inf)
+            same_group = (np.where(solo, pid, leader)[:, None] == np.where(solo, pid, leader)[None, :])
+            strength = np.where(same_group, 0.6, 2.0)
+            mag = strength * np.exp((2 * _BODY_R - d) / 0.3) * (d < 3.0)
+            force += np.sum(mag[..., None] * diff / np.maximum(d, 1e-6)[..., None], axis=1)
+        if len(self.obstacles):
+            near = nearest_on_segments(pos, self.obstacles)
+            away = pos[:, None, :] - near
+            dw = np.maximum(np.hypot(away[..., 0], away[..., 1]), 1e-6)
+            mag = 3.0 * np.exp((_BODY_R - dw) / 0.12) * (dw < 1.5)
+            nrm = away / dw[..., None]
+            force += np.sum(mag[..., None] * nrm, axis=1)
+            # Slide around an obstacle instead of stalling in front of it: push along the
+            # obstacle's surface, towards the side the desired direction leans to.
+            vd = v_des / np.maximum(np.hypot(v_des[:, 0], v_des[:, 1]), 1e-6)[:, None]
+            into = -np.sum(nrm * vd[:, None, :], axis=2)  # > 0: heading into the obstacle
+            tang = vd[:, None, :] + into[..., None] * nrm
+            tn = np.hypot(tang[..., 0], tang[..., 1])
+            perp = np.stack([-nrm[..., 1], nrm[..., 0]], axis=-1)
+            tang = np.where((tn < 1e-3)[..., None], perp, tang / np.maximum(tn, 1e-6)[..., None])
+            force += np.sum((mag * np.clip(into, 0.0, 1.0) * 1.5)[..., None] * tang, axis=1)
+        force[dwelling] *= 0.2  # standing people barely yield
+        acc = (v_des - vel) / _TAU + force
+        vel = vel + acc * dt
+        sp = np.hypot(vel[:, 0], vel[:, 1])
+        vmax = np.maximum(self.v_pref[:n] * 1.4, 0.5)
+        vel *= np.minimum(1.0, vmax / np.maximum(sp, 1e-9))[:, None]
+        vel[dwelling & (np.hypot(v_des[:, 0], v_des[:, 1]) == 0)] *= math.exp(-dt / 0.15)
+        self.vel[:n] = vel
+        self.pos[:n] = pos + vel * dt
+        sp = np.hypot(vel[:, 0], vel[:, 1])
+        moving = sp > 0.15
+        new_h = np.arctan2(vel[:, 1], vel[:, 0])
+        # Smooth the heading a little so the gait does not wobble with small velocity noise.
+        dh = np.angle(np.exp(1j * (new_h - self.heading[:n])))
+        self.heading[:n] = np.where(moving, self.heading[:n] + dh * min(1.0, dt / 0.15), self.heading[:n])
+        self._gait(dt, sp)
+
+        # Truth motion state with hysteresis.
+        st = self.stopped[:n]
+        to_stop = ~st & (sp < _STOP_BELOW)
+        to_walk = st & (sp > _WALK_ABOVE)
+        for i in np.flatnonzero(to_stop | to_walk):
+            self.stopped[i] = bool(to_stop[i])
+            events.append(TruthEvent(t, int(pid[i]), "stop" if to_stop[i] else "walk",
+                                     float(self.pos[i, 0]), float(self.pos[i, 1]), float(self.heading[i])))
+
+        # Groups leave together: followers exit with their leader when they are near.
+        if finished.any():
+            for i in np.flatnonzero(finished):
+                events.append(TruthEvent(t, int(pid[i]), "exit", float(self.pos[i, 0]), float(self.pos[i, 1]),
+                                         float(self.heading[i]), self.exit_portal[i]))
+            gone = set(int(p) for p in pid[finished])
+            for i in np.flatnonzero(~finished & ~solo):
+                if int(leader[i]) in gone:
+                    # Leave with the leader when in the same portal, else walk there alone.
+                    portal = next(p for p in self.sc.portals if p.name == self.exit_portal[i])
+                    if point_in_polygon(self.pos[i, 0], self.pos[i, 1], portal.polygon)[0]:
+                        finished[i] = True
+                        events.append(TruthEvent(t, int(pid[i]), "exit", float(self.pos[i, 0]), float(self.pos[i, 1]),
+                                                 float(self.heading[i]), self.exit_portal[i]))
+            self._remove(~finished)
+
+    def _gait(self, dt: float, sp: np.ndarray) -> None:
+        n = self.n
+        h = self.heading[:n]
+        fwd = np.column_stack([np.cos(h), np.sin(h)])
+        lat = np.column_stack([-fwd[:, 1], fwd[:, 0]])
+        # The length is fixed when the foot lifts off, so a person starting to walk takes a
+        # short first step and the feet never end up more than about a step apart.
+        step = self.step_len[:n]
+        slow = sp < 0.15
+        # Walking: progress by distance; slow/standing: finish the step in ~0.4 s, feet together.
+        self.step_dist[:n] += np.where(slow, step * dt / 0.4, sp * dt)
+        swing = 1 - self.stance[:n]
+        side = np.where(swing == 0, 1.0, -1.0)  # leg 0 is the left leg
+        reach = np.where(slow, 0.0, step / 2)
+        target = self.pos[:n] + fwd * reach[:, None] + lat * (side * _HIP)[:, None]
+        phase = self.step_dist[:n] / step
+        s = _smoothstep(phase)[:, None]
+        rows = np.arange(n)
+        self.feet[rows, swing] = self.swing_from[:n] + s * (target - self.swing_from[:n])
+        landed = np.flatnonzero(phase >= 1.0)
+        if len(landed):
+            self.feet[landed, swing[landed]] = target[landed]
+            old_stance = self.stance[landed]
+            self.stance[landed] = 1 - old_stance
+            self.swing_from[landed] = self.feet[landed, old_stance]
+            self.step_dist[landed] = 0.0
+            self.step_len[landed] = _step_length(sp[landed])
+
+    # ----------------------------------------------------------------- views
+    def leg_circles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(centres (2n, 2), radii (2n,), owner pid (2n,)) of every leg present."""
+        n = self.n
+        return (self.feet[:n].reshape(-1, 2).copy(), np.repeat(self.leg_r[:n], 2),
+                np.repeat(self.pid[:n], 2))
+
+    def snapshot(self) -> dict[str, np.ndarray]:
+        """Truth of everyone present now: pid, x, y, vx, vy, heading, stopped, legs (n, 2, 2)."""
+        n = self.n
+        return {
+            "pid": self.pid[:n].copy(),
+            "x": self.pos[:n, 0].copy(),
+            "y": self.pos[:n, 1].copy(),
+            "vx": self.vel[:n, 0].copy(),
+            "vy": self.vel[:n, 1].copy(),
+            "heading": self.heading[:n].copy(),
+            "stopped": self.stopped[:n].copy(),
+            "legs": self.feet[:n].copy(),
+        }

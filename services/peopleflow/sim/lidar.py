@@ -1,0 +1,200 @@
+"""Laser range finder models: ray casting plus the imperfections of real devices.
+
+`SensorSpec` describes one simulated sensor (model, true pose in the site frame, rate,
+clock offset and drift, noise, dropouts, mixed pixels). `Lidar(spec, world, start_epoch_ms)`
+precomputes the static background once and then, for each acquisition, casts its beams
+against the people's leg circles (`Lidar.measure`) and maps the true acquisition time to
+the sensor's own clock (`Lidar.stamp_ns`).
+
+Model defaults (`MODELS`), as in the contract:
+
+- `sick_lms1xx`: 1081 beams, -135..135 deg at 0.25 deg, 25 Hz, range 0.05..20 m, sigma 12 mm;
+- `hokuyo_utm30lx`: 721 beams, -90..90 deg at 0.25 deg, 10 Hz, range 0.023..30 m, sigma 15 mm.
+
+Clock: the reference clock is the true time (`start_epoch_ms + t`). A sensor's clock reads
+
+    t_sensor = t_ref - time_offset_ms + drift_ppm * 1e-6 * (t_ref - start)   (+ jitter, ms rounding)
+
+so `t_ref = t_sensor + time_offset_ms` (the contract's calibration convention) holds exactly
+at the start and to within the drift afterwards. Logging hosts write whole milliseconds,
+so stamps are rounded to 1 ms after a small Gaussian jitter (`jitter_ms`).
+
+Imperfections (each can be switched off with 0): Gaussian range noise `noise_m`; random
+per-beam dropouts `dropout`; grazing-incidence dropouts `grazing_dropout` (beams hitting a
+wall at less than ~8 deg from its surface); mixed pixels `mixed_pixel` (at a depth jump the
+far-side beam returns a range in between, the classic ghost point behind an edge); no
+return beyond `range_max` or below `range_min` (NaN).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .geometry import ray_circles, ray_segments
+from .world import World
+
+
+@dataclass(frozen=True)
+class ModelDefaults:
+    beams: int
+    angle_min_deg: float
+    angle_increment_deg: float
+    rate_hz: float
+    range_min: float
+    range_max: float
+    noise_m: float
+
+
+MODELS: dict[str, ModelDefaults] = {
+    "sick_lms1xx": ModelDefaults(1081, -135.0, 0.25, 25.0, 0.05, 20.0, 0.012),
+    "hokuyo_utm30lx": ModelDefaults(721, -90.0, 0.25, 10.0, 0.023, 30.0, 0.015),
+}
+
+
+@dataclass
+class SensorSpec:
+    """One simulated sensor. `None` fields take the model's defaults (`MODELS`)."""
+
+    id: str
+    model: str
+    x: float = 0.0
+    y: float = 0.0
+    yaw: float = 0.0
+    time_offset_ms: float = 0.0  # t_ref = t_sensor + time_offset_ms
+    drift_ppm: float = 0.0
+    rate_hz: float | None = None
+    beams: int | None = None
+    angle_min_deg: float | None = None
+    angle_increment_deg: float | None = None
+    range_min: float | None = None
+    range_max: float | None = None
+    noise_m: float | None = None
+    dropout: float = 0.002
+    grazing_dropout: float = 0.5
+    mixed_pixel: float = 0.1
+    jitter_ms: float = 0.3
+    phase_s: float | None = None  # first acquisition after start; None = drawn at random
+
+    def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise ValueError(f"sensor {self.id!r}: unknown simulated model {self.model!r} (expected one of {', '.join(MODELS)})")
+        d = MODELS[self.model]
+        for name in ("rate_hz", "beams", "angle_min_deg", "angle_increment_deg", "range_min", "range_max", "noise_m"):
+            if getattr(self, name) is None:
+                setattr(self, name, getattr(d, name))
+
+    @property
+    def angle_min(self) -> float:
+        return math.radians(self.angle_min_deg)
+
+    @property
+    def angle_increment(self) -> float:
+        return math.radians(self.angle_increment_deg)
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / float(self.rate_hz)
+
+
+@dataclass
+class Lidar:
+    """A sensor placed in a world; `measure` returns one scan's ranges."""
+
+    spec: SensorSpec
+    world: World
+    start_epoch_ms: int
+    rng: np.random.Generator = field(default_factory=np.random.default_rng)
+
+    def __post_init__(self) -> None:
+        s = self.spec
+        self.local_angles = s.angle_min + s.angle_increment * np.arange(s.beams)
+        self.world_angles = self.local_angles + s.yaw
+        self.cos = np.cos(self.world_angles)
+        self.sin = np.sin(self.world_angles)
+        # The static background never changes: cast it once.
+        d_seg, _, cos_inc = ray_segments(s.x, s.y, self.world_angles, self.world.segments)
+        d_cir, _ = ray_circles(s.x, s.y, self.world_angles, self.world.circles, self.world.radii)
+        self.background = np.minimum(d_seg, d_cir)
+        # Pillars are hit roughly head-on; only walls graze.
+        self.cos_incidence = np.where(d_cir < d_seg, 1.0, cos_inc)
+        self.grazing = self.cos_incidence < math.sin(math.radians(8.0))
+
+    def measure(self, centres: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Ranges (float32 metres, NaN = no return) and, per beam, the index of the leg circle
+        it hit (-1 = background or nothing), for leg circles at `centres` (K, 2)."""
+        s = self.spec
+        rng = self.rng
+        n = s.beams
+        true = self.background
+        hit = np.full(n, -1, dtype=np.int64)
+        if len(centres):
+            d_leg, idx = self._legs(centres, radii)
+            closer = d_leg < true
+            true = np.where(closer, d_leg, true)
+            hit = np.where(closer, idx, -1)
+        r = true.copy()
+        if s.mixed_pixel > 0:
+            r = self._mixed(r)
+        if s.noise_m > 0:
+            r = r + rng.normal(0.0, s.noise_m, n)
+        drop = np.zeros(n, dtype=bool)
+        if s.dropout > 0:
+            drop |= rng.random(n) < s.dropout
+        if s.grazing_dropout > 0:
+            drop |= self.grazing & (hit < 0) & (rng.random(n) < s.grazing_dropout)
+        drop |= ~np.isfinite(r) | (r > s.range_max) | (r < s.range_min)
+        r[drop] = np.nan
+        hit[drop] = -1
+        return r.astype(np.float32), hit
+
+    def _legs(self, centres: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s = self.spec
+        # Cull circles out of range or behind the sensor's field of view before the (beams x
+        # circles) product: cheap and keeps the matrix small.
+        qx = centres[:, 0] - s.x
+        qy = centres[:, 1] - s.y
+        dist = np.hypot(qx, qy)
+        keep = np.flatnonzero(dist < s.range_max + 1.0)
+        if not len(keep):
+            return np.full(s.beams, np.inf), np.full(s.beams, -1, dtype=np.int64)
+        c = centres[keep]
+        rad = np.asarray(radii, dtype=np.float64)[keep]
+        qx, qy = qx[keep], qy[keep]
+        b = qx[None, :] * self.cos[:, None] + qy[None, :] * self.sin[:, None]
+        cc = qx * qx + qy * qy - rad * rad
+        disc = b * b - cc[None, :]
+        ok = (disc >= 0.0) & (b > 0.0) & (cc[None, :] > 0.0)
+        t = np.where(ok, b - np.sqrt(np.where(ok, disc, 0.0)), np.inf)
+        j = np.argmin(t, axis=1)
+        d = t[np.arange(s.beams), j]
+        idx = np.where(np.isfinite(d), keep[j], -1)
+        del c
+        return d, idx
+
+    def _mixed(self, r: np.ndarray) -> np.ndarray:
+        """At a depth jump, the far-side beam sometimes returns a range in between."""
+        s = self.spec
+        a, b = r[:-1], r[1:]
+        fin = np.isfinite(a) & np.isfinite(b)
+        jump = fin & (np.abs(a - b) > 0.15)
+        cand = np.flatnonzero(jump & (self.rng.random(len(a)) < s.mixed_pixel))
+        if not len(cand):
+            return r
+        out = r.copy()
+        far = np.where(a[cand] > b[cand], cand, cand + 1)
+        near = np.where(a[cand] > b[cand], cand + 1, cand)
+        f = self.rng.uniform(0.2, 0.8, len(cand))
+        out[far] = r[near] + f * (r[far] - r[near])
+        return out
+
+    def stamp_ns(self, t_s: float) -> int:
+        """The sensor clock's stamp (ns, whole ms) of an acquisition at true time t_s (s)."""
+        s = self.spec
+        t_ref_ms = self.start_epoch_ms + t_s * 1000.0
+        t_ms = t_ref_ms - s.time_offset_ms + s.drift_ppm * 1e-6 * t_s * 1000.0
+        if s.jitter_ms > 0:
+            t_ms += self.rng.normal(0.0, s.jitter_ms)
+        return int(round(t_ms)) * 1_000_000
