@@ -1,0 +1,165 @@
+"""The CSV outputs of the contract (interfaces.md section 4), written from bus messages.
+
+    tracks.csv      t_ms,track_id,x_m,y_m,vx_mps,vy_mps,heading_rad,state[,sx_m,sy_m]
+    events.csv      t_ms,track_id,event,x_m,y_m,angle_rad,portal
+    detections.csv  t_ms,x_m,y_m,score[,sx_m,sy_m]
+
+from `tracks`, `event` and `detections` messages (schemas/tracks.json,
+event.json, detections.json). `sx_m,sy_m` are appended for a mobile reference
+sensor (its own frame at t_ms; empty when a message does not carry them).
+`t_ms` is the message's `stamp_ns` in milliseconds, with a fractional part
+only where the stamp has one (`1375192800041`, `1375192800041.5`). Lengths are
+written to 0.1 mm, speeds to 0.1 mm/s, angles to 1e-4 rad, scores to 1e-4.
+
+The recorder writes these live (one `CsvOutputs.write(msg)` per message,
+flushed with the capture); `peopleflow export` rewrites them from a capture.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any, TextIO
+
+TRACKS_HEADER = ("t_ms", "track_id", "x_m", "y_m", "vx_mps", "vy_mps", "heading_rad", "state")
+EVENTS_HEADER = ("t_ms", "track_id", "event", "x_m", "y_m", "angle_rad", "portal")
+DETECTIONS_HEADER = ("t_ms", "x_m", "y_m", "score")
+MOBILE_COLUMNS = ("sx_m", "sy_m")
+
+
+def t_ms(stamp_ns: int) -> str:
+    """Nanoseconds -> milliseconds text, fractional digits only where the stamp has them."""
+    ns = int(stamp_ns)
+    sign = "-" if ns < 0 else ""
+    ms, rem = divmod(abs(ns), 1_000_000)
+    if rem == 0:
+        return f"{sign}{ms}"
+    return f"{sign}{ms}.{rem:06d}".rstrip("0")
+
+
+def _num(v: Any, digits: int = 4) -> str:
+    if v is None:
+        return ""
+    f = float(v)
+    if not math.isfinite(f):
+        return ""
+    s = f"{f:.{digits}f}"
+    return "0." + "0" * digits if s == "-0." + "0" * digits else s  # no "-0.0000"
+
+
+def _opt(d: dict[str, Any], key: str) -> str:
+    return _num(d.get(key)) if key in d else ""
+
+
+def tracks_rows(msg: dict[str, Any], mobile: bool = False) -> list[list[str]]:
+    """One row per track of a `tracks` message."""
+    t = t_ms(msg["stamp_ns"])
+    rows = []
+    for tr in msg["tracks"]:
+        row = [t, str(int(tr["id"])), _num(tr["x"]), _num(tr["y"]), _num(tr["vx"]), _num(tr["vy"]),
+               _num(tr["heading"]), str(tr["state"])]
+        if mobile:
+            row += [_opt(tr, "sx"), _opt(tr, "sy")]
+        rows.append(row)
+    return rows
+
+
+def event_rows(msg: dict[str, Any], mobile: bool = False) -> list[list[str]]:
+    """The row of an `event` message (portal empty for walk / stop)."""
+    portal = msg.get("portal") or ""
+    return [[t_ms(msg["stamp_ns"]), str(int(msg["track_id"])), str(msg["event"]), _num(msg["x"]), _num(msg["y"]),
+             _num(msg["angle"]), str(portal)]]
+
+
+def detections_rows(msg: dict[str, Any], mobile: bool = False) -> list[list[str]]:
+    """One row per detection of a `detections` message."""
+    t = t_ms(msg["stamp_ns"])
+    rows = []
+    for d in msg["detections"]:
+        row = [t, _num(d["x"]), _num(d["y"]), _num(d["score"])]
+        if mobile:
+            row += [_opt(d, "sx"), _opt(d, "sy")]
+        rows.append(row)
+    return rows
+
+
+# kind -> (file name, header, mobile columns appended?, rows function). target.csv / cmd.csv join here.
+TABLES: dict[str, tuple[str, tuple[str, ...], bool, Callable[[dict[str, Any], bool], list[list[str]]]]] = {
+    "tracks": ("tracks.csv", TRACKS_HEADER, True, tracks_rows),
+    "event": ("events.csv", EVENTS_HEADER, False, event_rows),
+    "detections": ("detections.csv", DETECTIONS_HEADER, True, detections_rows),
+}
+
+
+def header_of(kind: str, mobile: bool = False) -> tuple[str, ...]:
+    _, header, has_mobile, _ = TABLES[kind]
+    return header + MOBILE_COLUMNS if (mobile and has_mobile) else header
+
+
+class CsvOutputs:
+    """tracks.csv, events.csv and detections.csv of one output folder.
+
+    All files are created with their header at once (a run with no people
+    still has them). `append=True` (a restarted recorder) continues files whose
+    header matches. `write(msg)` dispatches by `msg["kind"]`, ignores other
+    kinds, returns the rows written and raises KeyError / TypeError /
+    ValueError for a message missing fields (the caller counts it).
+    """
+
+    def __init__(self, folder: str | Path, mobile: bool = False, append: bool = False,
+                 kinds: Iterable[str] = tuple(TABLES)):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.mobile = mobile
+        self.rows: dict[str, int] = {}
+        self._files: dict[str, TextIO] = {}
+        self._writers: dict[str, Any] = {}
+        for kind in kinds:
+            name = TABLES[kind][0]
+            header = header_of(kind, mobile)
+            path = self.folder / name
+            mode = "w"
+            if append and path.exists() and _first_line(path) == ",".join(header):
+                mode = "a"
+            fh = open(path, mode, newline="", encoding="utf-8")
+            w = csv.writer(fh, lineterminator="\n")
+            if mode == "w":
+                w.writerow(header)
+            self._files[kind], self._writers[kind] = fh, w
+            self.rows[kind] = 0
+
+    def paths(self) -> dict[str, Path]:
+        return {k: self.folder / TABLES[k][0] for k in self._files}
+
+    def write(self, msg: dict[str, Any]) -> int:
+        kind = msg.get("kind")
+        w = self._writers.get(kind)
+        if w is None:
+            return 0
+        rows = TABLES[kind][3](msg, self.mobile)  # build all rows first: a bad message writes none
+        w.writerows(rows)
+        self.rows[kind] += len(rows)
+        return len(rows)
+
+    def flush(self) -> None:
+        for fh in self._files.values():
+            fh.flush()
+
+    def close(self) -> None:
+        for fh in self._files.values():
+            fh.close()
+        self._files.clear()
+        self._writers.clear()
+
+    def __enter__(self) -> CsvOutputs:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _first_line(path: Path) -> str:
+    with open(path, encoding="utf-8") as fh:
+        return fh.readline().rstrip("\r\n")

@@ -1,0 +1,539 @@
+"""Capture writer: everything that crossed the bus into closed, indexed MCAP files.
+
+`CaptureWriter` writes one channel per bus key (topic = the full zenoh key,
+e.g. `pf/hall/sensor/sick/scan`), message encoding `msgpack`, schema = the JSON
+Schema text of `schemas/<kind>.json` (encoding `jsonschema`). Payloads are
+written byte for byte as they were received: nothing is re-encoded.
+
+Files are chunked and zstd-compressed, the current chunk is closed and handed
+to the OS at least every `flush_s` seconds (so a SIGKILL loses at most that
+interval; `peopleflow recover` rewrites the cut file), and the capture rotates
+by size and by time into a folder of closed, indexed files:
+
+    capture.mcap, capture-0001.mcap, capture-0002.mcap, ...
+
+The first file keeps the contract's name `capture.mcap`; `capture_files()` in
+`io/capture.py` lists a folder in recording order. With `retention_files = N`
+only the newest N files are kept.
+
+Records: schema and channel records are written to the data section outside
+chunks, right when a channel first appears, so a file cut inside a chunk still
+names every channel of the chunks before it. Log time is the recorder's receive
+time (wall clock, never decreasing within a file: stamps of replayed logs are
+years old and each sensor has its own clock); publish time is the message's own
+`stamp_ns`.
+
+The message path is hand-written (one struct.pack and two bytearray appends per
+message) because mcap's `Writer.add_message` costs ~12 us a message, which is
+most of the recorder's budget at 5,000 scans/s; every other record is built with
+the `mcap` package's record classes, and files read back with its readers.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import struct
+import sys
+import time
+import zlib
+from array import array
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+from mcap.writer import MCAP0_MAGIC
+
+from .. import messages
+
+MESSAGE_ENCODING = "msgpack"
+SCHEMA_ENCODING = "jsonschema"
+PROFILE = ""  # no well-known profile fits msgpack + jsonschema
+LIBRARY = "peopleflow-recorder"
+BASE_NAME = "capture"
+
+_MSG_HDR = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log time, publish time
+_MSG_FIXED = 2 + 4 + 8 + 8
+_IDX_HDR = struct.Struct("<BQHI")  # opcode, record length, channel, records length
+_LITTLE = sys.byteorder == "little"
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """What a channel is, independent of any one file (ids are per file)."""
+
+    topic: str
+    message_encoding: str = MESSAGE_ENCODING
+    schema_name: str = ""  # "" = no schema
+    schema_encoding: str = ""
+    schema_data: bytes = b""
+    metadata: tuple[tuple[str, str], ...] = ()
+
+
+def bus_channel(topic: str, kind: str | None) -> ChannelSpec:
+    """The channel of a bus key carrying messages of `kind` (None or unknown: schemaless msgpack)."""
+    if kind is not None:
+        try:
+            sch = messages.schema(kind)
+        except messages.MessageError:
+            sch = None
+        if sch is not None:
+            return ChannelSpec(topic, MESSAGE_ENCODING, kind, SCHEMA_ENCODING, sch.text.encode("utf-8"))
+    return ChannelSpec(topic, MESSAGE_ENCODING)
+
+
+class McapFile:
+    """One MCAP file being written: chunked, zstd, fully indexed and summarised on close()."""
+
+    def __init__(
+        self,
+        path: Path,
+        chunk_size: int = 1 << 20,
+        compression_level: int = 3,
+        library: str = LIBRARY,
+    ):
+        self.path = Path(path)
+        self._fh = open(self.path, "wb", buffering=0)  # every write goes straight to the OS
+        self._pos = 0
+        self._chunk_size = chunk_size
+        self._zstd = zstandard.ZstdCompressor(level=compression_level)
+        self._chunk = bytearray()
+        self._chunk_start = 0
+        self._chunk_end = 0
+        self._index: dict[int, array] = {}  # channel id -> interleaved (log_time, offset)
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._attachment_indexes: list[AttachmentIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._counts: dict[int, int] = {}
+        self.message_count = 0
+        self.start_time: int | None = None
+        self.end_time = 0
+        self.closed = False
+        rb = RecordBuilder()
+        Header(profile=PROFILE, library=library).write(rb)
+        self._write(MCAP0_MAGIC + rb.end())
+
+    # --- low level ---
+
+    def _write(self, data: bytes | bytearray | memoryview) -> None:
+        view = memoryview(data)
+        while view:
+            n = self._fh.write(view)
+            if n is None:  # only for non-blocking files; ours blocks
+                continue
+            view = view[n:]
+        self._pos += len(data)
+
+    @property
+    def size(self) -> int:
+        """Bytes in the file plus the (uncompressed) chunk still in memory."""
+        return self._pos + len(self._chunk)
+
+    # --- records ---
+
+    def add_schema(self, name: str, encoding: str, data: bytes) -> int:
+        sid = len(self._schemas) + 1
+        sch = Schema(id=sid, name=name, encoding=encoding, data=data)
+        self._schemas.append(sch)
+        rb = RecordBuilder()
+        sch.write(rb)
+        self._write(rb.end())
+        return sid
+
+    def add_channel(self, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str] | None = None) -> int:
+        cid = len(self._channels) + 1
+        if cid > 0xFFFF:
+            raise ValueError(f"{self.path}: more than 65535 channels")
+        ch = Channel(id=cid, topic=topic, message_encoding=message_encoding, schema_id=schema_id, metadata=dict(metadata or {}))
+        self._channels.append(ch)
+        rb = RecordBuilder()
+        ch.write(rb)
+        self._write(rb.end())
+        return cid
+
+    def add_message(self, channel_id: int, log_time: int, publish_time: int, data: bytes, sequence: int = 0) -> None:
+        chunk = self._chunk
+        if not chunk:
+            self._chunk_start = log_time
+            self._chunk_end = log_time
+        elif log_time > self._chunk_end:
+            self._chunk_end = log_time
+        elif log_time < self._chunk_start:
+            self._chunk_start = log_time
+        idx = self._index.get(channel_id)
+        if idx is None:
+            idx = self._index[channel_id] = array("Q")
+        idx.append(log_time)
+        idx.append(len(chunk))
+        chunk += _MSG_HDR.pack(Opcode.MESSAGE, _MSG_FIXED + len(data), channel_id, sequence & 0xFFFFFFFF, log_time, publish_time)
+        chunk += data
+        self._counts[channel_id] = self._counts.get(channel_id, 0) + 1
+        self.message_count += 1
+        if self.start_time is None or log_time < self.start_time:
+            self.start_time = log_time
+        if log_time > self.end_time:
+            self.end_time = log_time
+        if len(chunk) >= self._chunk_size:
+            self.close_chunk()
+
+    def add_attachment(self, name: str, media_type: str, data: bytes, log_time: int = 0, create_time: int = 0) -> None:
+        self.close_chunk()
+        att = Attachment(create_time=create_time, log_time=log_time, name=name, media_type=media_type, data=data)
+        rb = RecordBuilder()
+        att.write(rb)
+        rec = rb.end()
+        self._attachment_indexes.append(AttachmentIndex(
+            offset=self._pos, length=len(rec), create_time=create_time, log_time=log_time,
+            data_size=len(data), name=name, media_type=media_type,
+        ))
+        self._write(rec)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self.close_chunk()
+        rb = RecordBuilder()
+        Metadata(name=name, metadata=dict(data)).write(rb)
+        rec = rb.end()
+        self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(rec), name=name))
+        self._write(rec)
+
+    def close_chunk(self) -> None:
+        """Compress the chunk in memory and write it with its message indexes (one OS write)."""
+        if not self._chunk:
+            return
+        raw = bytes(self._chunk)
+        self._chunk = bytearray()
+        comp = self._zstd.compress(raw)
+        chunk = Chunk(
+            compression="zstd", data=comp,
+            message_start_time=self._chunk_start, message_end_time=self._chunk_end,
+            uncompressed_crc=zlib.crc32(raw), uncompressed_size=len(raw),
+        )
+        rb = RecordBuilder()
+        chunk.write(rb)
+        chunk_rec = rb.end()
+        chunk_offset = self._pos
+        out = [chunk_rec]
+        offsets: dict[int, int] = {}
+        pos = chunk_offset + len(chunk_rec)
+        for cid, idx in self._index.items():
+            if not _LITTLE:
+                idx.byteswap()
+            body = idx.tobytes()
+            rec = _IDX_HDR.pack(Opcode.MESSAGE_INDEX, 2 + 4 + len(body), cid, len(body)) + body
+            offsets[cid] = pos
+            pos += len(rec)
+            out.append(rec)
+        self._index = {}
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=self._chunk_start, message_end_time=self._chunk_end,
+            chunk_start_offset=chunk_offset, chunk_length=len(chunk_rec),
+            message_index_offsets=offsets, message_index_length=pos - chunk_offset - len(chunk_rec),
+            compression="zstd", compressed_size=len(comp), uncompressed_size=len(raw),
+        ))
+        self._write(b"".join(out))
+
+    def flush(self, fsync: bool = False) -> None:
+        """Close the current chunk so that what was written survives a kill of this process."""
+        self.close_chunk()
+        if fsync:
+            os.fsync(self._fh.fileno())
+
+    def close(self) -> None:
+        """Write the summary (schemas, channels, statistics, indexes), footer and magic."""
+        if self.closed:
+            return
+        self.close_chunk()
+        rb = RecordBuilder()
+        DataEnd(data_section_crc=0).write(rb)
+        self._write(rb.end())
+        summary_start = self._pos
+        sb = RecordBuilder()
+        offsets: list[SummaryOffset] = []
+
+        def group(opcode: Opcode, records: list) -> None:
+            if not records:
+                return
+            start = sb.count
+            for r in records:
+                r.write(sb)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start, group_length=sb.count - start))
+
+        stats = Statistics(
+            message_count=self.message_count,
+            schema_count=len(self._schemas),
+            channel_count=len(self._channels),
+            attachment_count=len(self._attachment_indexes),
+            metadata_count=len(self._metadata_indexes),
+            chunk_count=len(self._chunk_indexes),
+            message_start_time=self.start_time or 0,
+            message_end_time=self.end_time,
+            channel_message_counts=dict(self._counts),
+        )
+        group(Opcode.SCHEMA, self._schemas)
+        group(Opcode.CHANNEL, self._channels)
+        group(Opcode.STATISTICS, [stats])
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.ATTACHMENT_INDEX, self._attachment_indexes)
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        summary_offset_start = summary_start + sb.count
+        for o in offsets:
+            o.write(sb)
+        summary = sb.end()
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start), crc)
+        fb = RecordBuilder()
+        Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc).write(fb)
+        self._write(summary + fb.end() + MCAP0_MAGIC)
+        self._fh.close()
+        self.closed = True
+
+    def abandon(self) -> None:
+        """Close the OS file without a summary (tests simulate a crash with it)."""
+        self._fh.close()
+        self.closed = True
+
+
+# --- file names of a capture set ---
+
+_NAME = re.compile(r"^(?P<base>.+?)(?:-(?P<n>\d{4,}))?\.mcap$")
+
+
+def capture_name(base: str, index: int) -> str:
+    return f"{base}.mcap" if index == 0 else f"{base}-{index:04d}.mcap"
+
+
+def capture_index(path: Path, base: str = BASE_NAME) -> int | None:
+    """Position of a file in its capture set (capture.mcap = 0, capture-0007.mcap = 7), None if foreign."""
+    m = _NAME.match(Path(path).name)
+    if not m or m.group("base") != base:
+        return None
+    return int(m.group("n")) if m.group("n") else 0
+
+
+def capture_set(folder: Path, base: str = BASE_NAME) -> list[Path]:
+    """The files of a capture in a folder, in recording order."""
+    found = []
+    if Path(folder).is_dir():
+        for p in Path(folder).iterdir():
+            i = capture_index(p, base)
+            if i is not None and p.is_file():
+                found.append((i, p))
+    return [p for _, p in sorted(found)]
+
+
+@dataclass
+class WriterStats:
+    messages: int = 0
+    bytes_in: int = 0
+    files: int = 0
+    flushes: int = 0
+    removed: list[Path] = field(default_factory=list)
+
+
+class CaptureWriter:
+    """A rotating MCAP capture in one folder.
+
+    `write(topic, payload, log_time_ns, publish_time_ns, spec)` appends one
+    message; the channel is declared in each file on first use from `spec`
+    (remembered per topic, so later calls may omit it). Call `tick()` often
+    (the recorder does after every batch): it flushes when `flush_s` has
+    passed. Rotation happens before a message that would go to a file already
+    `rotate_mb` large or `rotate_s` old (by log time); `on_new_file(writer)` is
+    called after each new file is opened (the Foxglove mirror re-sends its
+    transforms there so each file stands alone).
+
+    `resume=False` starts a new capture: files of an earlier capture with the
+    same base name in the folder are removed (reported in stats.removed).
+    `resume=True` (a restarted recorder) keeps them and continues numbering.
+    """
+
+    def __init__(
+        self,
+        folder: str | Path,
+        base: str = BASE_NAME,
+        *,
+        flush_s: float = 1.0,
+        rotate_mb: float = 1024.0,
+        rotate_s: float = 3600.0,
+        retention_files: int = 0,
+        chunk_size: int = 1 << 20,
+        compression_level: int = 3,
+        resume: bool = False,
+        fsync: bool = False,
+        metadata: dict[str, str] | None = None,
+        attachments: list[tuple[str, str, bytes]] | None = None,
+        on_new_file: Callable[[CaptureWriter], None] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.base = base
+        self.flush_s = float(flush_s)
+        self.rotate_bytes = int(rotate_mb * 1e6) if rotate_mb and rotate_mb > 0 else 0
+        self.rotate_ns = int(rotate_s * 1e9) if rotate_s and rotate_s > 0 else 0
+        self.retention_files = int(retention_files)
+        self.chunk_size = int(chunk_size)
+        self.compression_level = int(compression_level)
+        self.fsync = fsync
+        self.metadata = dict(metadata or {})
+        self.attachments = list(attachments or [])
+        self.on_new_file = on_new_file
+        self._clock = clock
+        self.stats = WriterStats()
+        self._specs: dict[str, ChannelSpec] = {}
+        self._ids: dict[str, int] = {}  # topic -> channel id in the current file
+        self._schema_ids: dict[tuple[str, str, bytes], int] = {}
+        self._file: McapFile | None = None
+        self._file_first_log: int | None = None
+        self._last_log = 0
+        self._last_flush = clock()
+        self.files: list[Path] = []  # every file this writer created, in order (some may be deleted by retention)
+
+        existing = capture_set(self.folder, base)
+        if resume:
+            self._next_index = (capture_index(existing[-1], base) + 1) if existing else 0
+        else:
+            for p in existing:
+                p.unlink()
+                self.stats.removed.append(p)
+            self._next_index = 0
+        self._open()
+
+    # --- files ---
+
+    @property
+    def path(self) -> Path:
+        assert self._file is not None
+        return self._file.path
+
+    def _open(self) -> None:
+        path = self.folder / capture_name(self.base, self._next_index)
+        self._next_index += 1
+        self._file = McapFile(path, self.chunk_size, self.compression_level)
+        self._ids = {}
+        self._schema_ids = {}
+        self._file_first_log = None
+        self.files.append(path)
+        self.stats.files += 1
+        meta = {"file_index": str(self._next_index - 1), "opened_ns": str(time.time_ns()), **self.metadata}
+        self._file.add_metadata("peopleflow", meta)
+        for name, media_type, data in self.attachments:
+            self._file.add_attachment(name, media_type, data, log_time=time.time_ns(), create_time=time.time_ns())
+        self._enforce_retention()
+        if self.on_new_file is not None:
+            self.on_new_file(self)
+
+    def _enforce_retention(self) -> None:
+        if self.retention_files <= 0:
+            return
+        files = capture_set(self.folder, self.base)
+        current = self._file.path if self._file else None
+        for p in files[: max(0, len(files) - self.retention_files)]:
+            if p != current:
+                p.unlink(missing_ok=True)
+                self.stats.removed.append(p)
+
+    def rotate(self) -> None:
+        """Close the current file (summary, indexes) and continue in the next one."""
+        assert self._file is not None
+        self._file.close()
+        self._open()
+
+    # --- channels and messages ---
+
+    def define(self, spec: ChannelSpec) -> None:
+        """Remember a channel (declared in each file when its first message comes)."""
+        self._specs[spec.topic] = spec
+
+    def known(self, topic: str) -> bool:
+        return topic in self._specs
+
+    def _declare(self, topic: str) -> int:
+        spec = self._specs[topic]
+        assert self._file is not None
+        sid = 0
+        if spec.schema_name:
+            skey = (spec.schema_name, spec.schema_encoding, spec.schema_data)
+            sid = self._schema_ids.get(skey, 0)
+            if not sid:
+                sid = self._schema_ids[skey] = self._file.add_schema(*skey)
+        cid = self._file.add_channel(topic, spec.message_encoding, sid, dict(spec.metadata))
+        self._ids[topic] = cid
+        return cid
+
+    def write(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int = 0,
+              spec: ChannelSpec | None = None, sequence: int = 0) -> None:
+        """Append one message. Log times that go backwards are clamped (files stay ordered)."""
+        if log_time_ns < self._last_log:
+            log_time_ns = self._last_log
+        self._last_log = log_time_ns
+        f = self._file
+        assert f is not None
+        if self._file_first_log is None:
+            self._file_first_log = log_time_ns
+        elif (self.rotate_bytes and f.size >= self.rotate_bytes) or (
+            self.rotate_ns and log_time_ns - self._file_first_log >= self.rotate_ns
+        ):
+            self.rotate()
+            f = self._file
+            if self._file_first_log is None:
+                self._file_first_log = log_time_ns
+        cid = self._ids.get(topic)
+        if cid is None:
+            if spec is not None:
+                self._specs[topic] = spec
+            elif topic not in self._specs:
+                self._specs[topic] = ChannelSpec(topic)
+            cid = self._declare(topic)
+        f.add_message(cid, log_time_ns, publish_time_ns if publish_time_ns > 0 else 0, data, sequence)
+        self.stats.messages += 1
+        self.stats.bytes_in += len(data)
+
+    def tick(self, now: float | None = None) -> bool:
+        """Flush if `flush_s` has passed since the last flush; True if it flushed."""
+        now = self._clock() if now is None else now
+        if now - self._last_flush >= self.flush_s:
+            self.flush(now)
+            return True
+        return False
+
+    def flush(self, now: float | None = None) -> None:
+        assert self._file is not None
+        self._file.flush(fsync=self.fsync)
+        self._last_flush = self._clock() if now is None else now
+        self.stats.flushes += 1
+
+    def close(self) -> None:
+        if self._file is not None and not self._file.closed:
+            self._file.close()
+
+    def abandon(self) -> None:
+        """Stop without writing a summary, as a crash would (for tests)."""
+        if self._file is not None and not self._file.closed:
+            self._file.abandon()
+
+    def __enter__(self) -> CaptureWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
