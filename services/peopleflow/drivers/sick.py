@@ -129,17 +129,18 @@ class SickClient(Client):
         ident = []
         r = await self._request(t, "sRN", "DeviceIdent", optional=True)
         if r is not None:
-            ident.append(_printable(r.text()))
+            ident.append(" ".join(_printable(x) for x in r.strings()))
         r = await self._request(t, "sRN", "FirmwareVersion", optional=True)
         if r is not None:
-            ident.append("firmware " + _printable(r.text()))
+            ident.append("firmware " + " ".join(_printable(x) for x in r.strings()))
         self.stats.device = "; ".join(x for x in ident if x)
         r = await self._request(t, "sRN", "SCdevicestate", optional=True)
         if r is not None:
             with _suppress_cola():
                 state = {0: "busy", 1: "ready", 2: "error"}.get(r.ints("B")[0], "unknown")
-                self.stats.device_status = state
-                self._on_event("status", f"device state {state}")
+                if state != "ready":
+                    self.stats.device_status = f"device state {state}"
+                    self._on_event("status", self.stats.device_status)
 
         if o.scan_frequency_hz > 0 and o.resolution_deg > 0:
             r = await self._request(t, "sMN", "mLMPsetscancfg", [

@@ -317,6 +317,34 @@ class Reply:
             raise ColaError(f"{self.method} {self.name}: expected {n} values, got {len(self.rest)}")
         return [parse_int(t) for t in self.rest[:n]]
 
+    def strings(self) -> list[str]:
+        """Length-prefixed strings (e.g. DeviceIdent's name and version); stops at the first misfit."""
+        out: list[str] = []
+        if self.binary:
+            assert isinstance(self.rest, bytes)
+            o = 0
+            while o + 2 <= len(self.rest):
+                (n,) = struct.unpack_from(">H", self.rest, o)
+                if o + 2 + n > len(self.rest):
+                    break
+                out.append(self.rest[o + 2 : o + 2 + n].decode("latin-1"))
+                o += 2 + n
+            return out
+        assert isinstance(self.rest, list)
+        toks, i = self.rest, 0
+        while i < len(toks):
+            try:
+                n = parse_int(toks[i])
+            except ColaError:
+                break
+            parts: list[str] = []
+            i += 1
+            while i < len(toks) and sum(len(x) for x in parts) + max(0, len(parts) - 1) < n:
+                parts.append(toks[i])
+                i += 1
+            out.append(" ".join(parts))
+        return out
+
     def text(self) -> str:
         if self.binary:
             assert isinstance(self.rest, bytes)
