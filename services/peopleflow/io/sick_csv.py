@@ -36,14 +36,6 @@ warnings.filterwarnings(
 )
 
 
-def _nth(line: str, sep: str, n: int) -> int:
-    """Index of the n-th (1-based) `sep` in line."""
-    pos = -1
-    for _ in range(n):
-        pos = line.find(sep, pos + 1)
-    return pos
-
-
 def _field_problem(fields: list[str], first: int) -> str:
     """Say which reading field is not a non-negative integer (fields[i] is field first+i)."""
     for i, f in enumerate(fields):
@@ -83,14 +75,14 @@ def parse_sick_line(line: str, beams: int) -> tuple[int, np.ndarray, str]:
         form = "raw"
     else:
         raise _CountError(nfields)
-    first_sep = s.find(";")
-    stamp_text = s[:first_sep].strip()
+    # one C call splits off the leading fields; the readings stay one string for fromstring
+    parts = s.split(";", lead)
+    tail = parts[lead]
+    stamp_text = parts[0].strip()
     try:
         stamp = parse_stamp_ns(stamp_text)
     except ValueError:
         raise ValueError(f"bad time stamp {stamp_text[:40]!r}") from None
-    pos = first_sep if lead == 1 else _nth(s, ";", lead)
-    tail = s[pos + 1 :]
     try:
         mm = np.fromstring(tail, dtype=np.int64, sep=";")
     except ValueError:

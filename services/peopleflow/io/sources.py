@@ -197,7 +197,9 @@ def read_sensor(
     return _model_reader(
         p, fmt, sensor.model, report, stats, label,
         beams=sensor.beams, angle_min=sensor.angle_min, angle_increment=sensor.angle_increment,
-        range_max=sensor.range_max, units=sensor.units,
+        range_max=sensor.range_max,
+        # a generic "laserscan" sensor's units ("m") would force metres on preprocessed Hokuyo mm
+        units=sensor.units if sensor.model == "hokuyo_utm30lx" else None,
     )
 
 
