@@ -50,6 +50,7 @@ DRAIN_QUIET_S = 0.3
 DRAIN_MAX_S = 3.0
 TICK_S = 0.1  # flush check when no message arrives
 COUNTER_EVERY = 256
+ACK_EARLY = 64  # acks in one batch that make the recorder publish them at once
 CONTROL_KINDS = ("status", "flow")  # traffic that does not count as data when draining
 
 _SENSOR_KINDS = {"scan": "scan", "odom": "odometry", "foreground": "foreground", "background": "background"}
@@ -121,6 +122,7 @@ class Recorder:
         self.messages = 0
         self.bad = 0
         self._last_log = 0
+        self._unflushed_acks = 0
 
     def _new_key(self, topic: str, msg: Any) -> _Key:
         rel = topic[len(self.prefix):] if topic.startswith(self.prefix) else topic
@@ -151,7 +153,6 @@ class Recorder:
         keys = self._keys
         ctx = self.ctx
         data_seen = False
-        acked = False
         for topic, payload in batch:
             try:
                 msg = msgpack.unpackb(payload, raw=False)
@@ -182,9 +183,11 @@ class Recorder:
                 self._bad(k, f"{kind} message unusable ({type(e).__name__}: {e})")
             if k.stream is not None:
                 ctx.consumed(k.stream, seq)
-                acked = True
-        if acked:
-            # Ack at once rather than on the 5 ms timer: a --fast producer's window refills sooner.
+                self._unflushed_acks += 1
+        if self._unflushed_acks >= ACK_EARLY:
+            # A big batch: ack at once rather than on the 5 ms timer, so a --fast producer's
+            # window refills sooner; small batches leave it to the timer (fewer puts).
+            self._unflushed_acks = 0
             ctx.flush_acks()
         if data_seen:
             self.last_data = time.monotonic()
