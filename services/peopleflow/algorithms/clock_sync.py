@@ -64,6 +64,11 @@ class Unwrapper:
             return self._start(raw, host_ns), True
         dev = self._last + advance
         host_span = host_ns - self._ref_host
+        # Silent for longer than a whole wrap (a long disconnection): the host clock says
+        # how many full turns the counter made meanwhile.
+        behind = host_span - (dev - self._ref_dev)
+        if behind > self.modulus // 2:
+            dev += round(behind / self.modulus) * self.modulus
         if dev - self._ref_dev > host_span + self.tolerance + self.max_drift * abs(host_span):
             return self._start(raw, host_ns), True
         self._last_raw, self._last = raw, dev

@@ -20,6 +20,7 @@ import math
 import os
 import random
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -101,6 +102,10 @@ class FakeStats:
     damaged_sent: int = 0  # scans deliberately cut short or corrupted
     garbage_sent: int = 0  # bytes of garbage written
     faults: list[str] = field(default_factory=list)
+    # Identity (device stamp / replay index) of the latest intact scans sent, and the latest
+    # commands received: bounded, the fake may run for days.
+    sent_ids: deque = field(default_factory=lambda: deque(maxlen=100_000))
+    commands: deque = field(default_factory=lambda: deque(maxlen=10_000))
 
 
 class Conn:
@@ -270,7 +275,7 @@ class FakeServer:
             await asyncio.sleep(max(0.0, self.t0 + when - time.monotonic()))
             self.inject(kind)
 
-    def send_telegram(self, conn: Conn, good: bytes, corrupt) -> bool:
+    def send_telegram(self, conn: Conn, good: bytes, corrupt, ident=None) -> bool:
         """Write one telegram, applying a pending fault. `corrupt(data)` returns a damaged copy.
         Returns False if the connection is gone after this."""
         if conn.stalled:
@@ -284,6 +289,7 @@ class FakeServer:
         if fault is None:
             conn.write(good)
             self.stats.scans_sent += 1
+            self.stats.sent_ids.append(ident)
             return True
         if fault == "stall":
             conn.stalled = True

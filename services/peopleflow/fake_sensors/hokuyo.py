@@ -29,7 +29,9 @@ class FakeHokuyo(FakeServer):
         )
         self.clock = DeviceClock(1000.0, scip.TIMESTAMP_MODULUS_MS, start_ms, drift_ppm)
         self.laser_on = False
-        self.last_scan: np.ndarray | None = None  # raw mm of the last scan sent (tests)
+        # Raw values of the scans sent, by device time stamp (tests compare what the driver got).
+        self.sent: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
+        self.record = False
 
     def power_cycle(self) -> None:
         self.clock.reset(0)
@@ -61,6 +63,7 @@ class FakeHokuyo(FakeServer):
 
     def _command(self, conn: Conn, line: str) -> None:
         cmd = line.split(";", 1)[0]
+        self.stats.commands.append(cmd)
         if cmd == "SCIP2.0":
             self._answer(conn, line, "00")
         elif cmd == "VV":
@@ -137,10 +140,12 @@ class FakeHokuyo(FakeServer):
             while not conn.closed:
                 if not conn.stalled:
                     mm, inten = self.scan_values(req)
-                    self.last_scan = mm
+                    stamp = self.clock.now()
+                    if self.record:
+                        self.sent[stamp] = (mm, inten)
                     left = max(0, remaining - 1) if req.remaining else 0
-                    block = scip.encode_scan(req, left, self.clock.now(), mm, inten)
-                    if not self.send_telegram(conn, block, self.corrupt):
+                    block = scip.encode_scan(req, left, stamp, mm, inten)
+                    if not self.send_telegram(conn, block, self.corrupt, stamp):
                         return
                     await conn.drain()
                     if req.remaining:

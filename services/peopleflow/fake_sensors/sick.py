@@ -117,6 +117,7 @@ class FakeSick(FakeServer):
 
     def _command(self, conn: Conn, payload: bytes) -> None:
         method, name, rest = cola.split_head(payload)
+        self.stats.commands.append(f"{method} {name}")
         key = (method, name)
         if key == ("sMN", "SetAccessMode"):
             a = self._args(rest, "BI")
@@ -181,6 +182,7 @@ class FakeSick(FakeServer):
         step = round(2_700_000 / (n - 1))
         start = -450_000
         now_us = self.clock.now()
+        self.last_stamp_us = (now_us - 3000) & 0xFFFFFFFF
         mm = self.scene.ranges_mm(self.clock_seconds(), math.radians(start / 1e4 - 90), math.radians(step / 1e4), n)
         mm = np.clip(mm, 0, 65535).astype(np.uint16)
         self.scan_counter = (self.scan_counter + 1) & 0xFFFF
@@ -217,7 +219,8 @@ class FakeSick(FakeServer):
             while not conn.closed:
                 payload = None if conn.stalled else self.next_payload()
                 if payload is not None:
-                    if not self.send_telegram(conn, cola.frame(payload, self.binary), self.corrupt):
+                    ident = self.replay_index - 1 if self.replay else self.last_stamp_us
+                    if not self.send_telegram(conn, cola.frame(payload, self.binary), self.corrupt, ident):
                         return
                     await conn.drain()
                 await ticker.wait()
