@@ -557,3 +557,50 @@ def test_read_sensor_uses_site_geometry_and_labels(tmp_path: Path) -> None:
     pose = sources.sensor_static_pose(site.sensor("bag"))
     assert pose is not None and math.isclose(pose.x, 0.5, abs_tol=1e-9)
     assert sources.sensor_static_pose(site.sensor("sick")) is None
+
+
+# ---------------------------------------------------------------- damaged copies of simulated logs
+
+
+@pytest.mark.parametrize("ts_form, log_form", [("iso", "raw"), ("epoch", "preprocessed")])
+def test_damaged_simulated_logs(tmp_path: Path, ts_form: str, log_form: str) -> None:
+    sim = pytest.importorskip("peopleflow.sim")
+    from peopleflow.config import load_site
+
+    site = load_site(sim.write_scenario(sim.presets.get("hall"), 4.0, tmp_path / "sim", seed=3,
+                                        ts_form=ts_form, log_form=log_form))
+    for sensor in site.sensors:
+        clean = [s for s in sources.read_sensor(sensor) if isinstance(s, Scan)]
+        lines = sensor.path.read_text().splitlines()
+        assert len(clean) == len(lines) > 30
+        sep = ";" if sensor.model == "sick_lms1xx" else " "
+        fields = lines[12].split(sep)
+        damaged = list(lines)
+        damaged[5] = lines[5][: len(lines[5]) // 2]                              # line 6: truncated
+        damaged[12] = sep.join(fields[:-3] + ["x1"] + fields[-2:])                # line 13: text in a field
+        damaged[20] = sep.join(lines[20].split(sep)[:-1] + ["nan"])             # line 21: NaN
+        damaged[24], damaged[25] = lines[25], lines[24]                          # lines 25/26 swapped
+        damaged.insert(30, lines[29])                                            # line 31: duplicate of 30
+        damaged.insert(10, "")                                                   # an empty line 11
+        bad = tmp_path / f"damaged_{sensor.path.name}"
+        bad.write_text("\n".join(damaged) + "\n")
+        reports: list[str] = []
+        stats = ReadStats()
+        got = [s for s in sources.read_log(bad, model=sensor.model, report=reports.append, stats=stats)
+               if isinstance(s, Scan)]
+        n_fields = len(lines[5].split(sep))
+        half = len(damaged[5].split(sep))
+        assert reports[0] == f"{bad}:6: expected {n_fields} fields, got {half}"
+        assert reports[1].startswith(f"{bad}:14: field {len(fields) - 2} is not")
+        assert reports[2] == f"{bad}:22: NaN in field {n_fields}"
+        assert reports[3].startswith(f"{bad}:27: time stamp goes backwards by ")
+        assert reports[3].endswith("(line 26); scan skipped")
+        assert reports[4] == f"{bad}:32: duplicate of line 31; scan skipped"
+        assert len(reports) == 5
+        assert (stats.bad, stats.backwards, stats.duplicates, stats.empty) == (3, 1, 1, 1)
+        # every other scan comes out unchanged
+        lost = {5, 12, 20, 24}  # 0-based indices in the clean log (line 25 sorts after 26 and is skipped)
+        want = [s for i, s in enumerate(clean) if i not in lost]
+        assert [s.stamp_ns for s in got] == [s.stamp_ns for s in want]
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a.ranges, b.ranges)
