@@ -37,6 +37,7 @@ _WALK_ABOVE = 0.35
 _TAU = 0.5  # s, relaxation towards the desired velocity
 _BODY_R = 0.25  # m, personal radius for avoidance
 _HIP = 0.10  # m, half the lateral distance between the legs
+_DYN_DT = 0.1  # s, period of decisions and forces
 
 
 @dataclass
@@ -77,6 +78,7 @@ class Crowd:
         rate = scenario.arrivals_per_min / 60.0
         self.rate = rate
         self.next_arrival = start_s + (rng.exponential(1.0 / rate) if rate > 0 else math.inf)
+        self.next_dyn = start_s
         self._weights = np.array([p.weight for p in scenario.portals], dtype=np.float64)
 
     # ----------------------------------------------------------------- storage
@@ -203,17 +205,39 @@ class Crowd:
 
     # ----------------------------------------------------------------- dynamics
     def advance(self, t: float) -> list[TruthEvent]:
-        """Move everyone to time t (s); returns the truth events that happened on the way."""
+        """Move everyone to time t (s); returns the truth events that happened on the way.
+
+        Decisions and forces (routes, avoidance, groups, events) run at a fixed 10 Hz;
+        between them everyone moves at constant velocity and the legs swing, exactly at
+        the requested times (the scan times), which keeps the cost per scan small."""
         events: list[TruthEvent] = []
-        # Sub-step so that no integration step is longer than 50 ms.
-        while self.t < t - 1e-12:
-            t_next = min(t, self.t + 0.05)
-            while self.next_arrival <= t_next:
-                self._spawn_group(self.next_arrival, events)
-                self.next_arrival += self.rng.exponential(1.0 / self.rate)
-            self._step(t_next - self.t, t_next, events)
+        while True:
+            if self.t >= self.next_dyn - 1e-9:
+                while self.next_arrival <= self.t + 1e-9:
+                    self._spawn_group(self.t, events)
+                    self.next_arrival += self.rng.exponential(1.0 / self.rate)
+                self._step(_DYN_DT, self.t, events)
+                self.next_dyn += _DYN_DT
+            if self.t >= t - 1e-12:
+                break
+            t_next = min(t, self.next_dyn)
+            self._move(t_next - self.t)
             self.t = t_next
         return events
+
+    def _move(self, dt: float) -> None:
+        n = self.n
+        if n == 0 or dt <= 0:
+            return
+        vel = self.vel[:n]
+        self.pos[:n] += vel * dt
+        sp = np.hypot(vel[:, 0], vel[:, 1])
+        moving = sp > 0.15
+        new_h = np.arctan2(vel[:, 1], vel[:, 0])
+        # Smooth the heading a little so the gait does not wobble with small velocity noise.
+        dh = np.remainder(new_h - self.heading[:n] + np.pi, 2 * np.pi) - np.pi
+        self.heading[:n] = np.where(moving, self.heading[:n] + dh * min(1.0, dt / 0.15), self.heading[:n])
+        self._gait(dt, sp)
 
     def _step(self, dt: float, t: float, events: list[TruthEvent]) -> None:
         n = self.n
@@ -326,14 +350,7 @@ class Crowd:
         vel *= np.minimum(1.0, vmax / np.maximum(sp, 1e-9))[:, None]
         vel[dwelling & (np.hypot(v_des[:, 0], v_des[:, 1]) == 0)] *= math.exp(-dt / 0.15)
         self.vel[:n] = vel
-        self.pos[:n] = pos + vel * dt
         sp = np.hypot(vel[:, 0], vel[:, 1])
-        moving = sp > 0.15
-        new_h = np.arctan2(vel[:, 1], vel[:, 0])
-        # Smooth the heading a little so the gait does not wobble with small velocity noise.
-        dh = np.angle(np.exp(1j * (new_h - self.heading[:n])))
-        self.heading[:n] = np.where(moving, self.heading[:n] + dh * min(1.0, dt / 0.15), self.heading[:n])
-        self._gait(dt, sp)
 
         # Truth motion state with hysteresis.
         st = self.stopped[:n]

@@ -151,36 +151,58 @@ class Lidar:
         return r.astype(np.float32), hit
 
     def _legs(self, centres: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Distance to the nearest leg circle per beam (inf = none) and that circle's index.
+
+        Only the few beams inside each circle's angular width are tested (a leg covers a
+        handful of beams), instead of the full beams x circles product."""
         s = self.spec
-        # Cull circles out of range or behind the sensor's field of view before the (beams x
-        # circles) product: cheap and keeps the matrix small.
+        n = s.beams
+        dist = np.full(n, np.inf)
+        owner = np.full(n, -1, dtype=np.int64)
         qx = centres[:, 0] - s.x
         qy = centres[:, 1] - s.y
-        dist = np.hypot(qx, qy)
-        keep = np.flatnonzero(dist < s.range_max + 1.0)
+        rad = np.asarray(radii, dtype=np.float64)
+        d2 = qx * qx + qy * qy
+        keep = np.flatnonzero((d2 > rad * rad) & (d2 < (s.range_max + 1.0) ** 2))
         if not len(keep):
-            return np.full(s.beams, np.inf), np.full(s.beams, -1, dtype=np.int64)
-        c = centres[keep]
-        rad = np.asarray(radii, dtype=np.float64)[keep]
-        qx, qy = qx[keep], qy[keep]
-        b = qx[None, :] * self.cos[:, None] + qy[None, :] * self.sin[:, None]
-        cc = qx * qx + qy * qy - rad * rad
-        disc = b * b - cc[None, :]
-        ok = (disc >= 0.0) & (b > 0.0) & (cc[None, :] > 0.0)
+            return dist, owner
+        qx, qy, rad, d2 = qx[keep], qy[keep], rad[keep], d2[keep]
+        bearing = np.arctan2(qy, qx) - s.yaw - s.angle_min
+        bearing = np.remainder(bearing, 2 * np.pi)  # 0 .. 2 pi from the first beam
+        half = np.arcsin(np.minimum(1.0, rad / np.sqrt(d2)))
+        inc = s.angle_increment
+        i0 = np.ceil((bearing - half) / inc).astype(np.int64)
+        i1 = np.floor((bearing + half) / inc).astype(np.int64)
+        i0 = np.maximum(i0, 0)
+        i1 = np.minimum(i1, n - 1)
+        cnt = np.maximum(i1 - i0 + 1, 0)
+        total = int(cnt.sum())
+        if total == 0:
+            return dist, owner
+        circ = np.repeat(np.arange(len(keep)), cnt)
+        starts = np.cumsum(cnt) - cnt
+        beam = i0[circ] + (np.arange(total) - starts[circ])
+        b = qx[circ] * self.cos[beam] + qy[circ] * self.sin[beam]
+        disc = b * b - (d2[circ] - rad[circ] ** 2)
+        ok = (disc >= 0.0) & (b > 0.0)
         t = np.where(ok, b - np.sqrt(np.where(ok, disc, 0.0)), np.inf)
-        j = np.argmin(t, axis=1)
-        d = t[np.arange(s.beams), j]
-        idx = np.where(np.isfinite(d), keep[j], -1)
-        del c
-        return d, idx
+        # Nearest circle per beam: sort by (beam, distance) and keep each beam's first.
+        order = np.lexsort((t, beam))
+        beam_s = beam[order]
+        first = np.ones(total, dtype=bool)
+        first[1:] = beam_s[1:] != beam_s[:-1]
+        sel = order[first]
+        dist[beam[sel]] = t[sel]
+        owner[beam[sel]] = np.where(np.isfinite(t[sel]), keep[circ[sel]], -1)
+        return dist, owner
 
     def _mixed(self, r: np.ndarray) -> np.ndarray:
         """At a depth jump, the far-side beam sometimes returns a range in between."""
         s = self.spec
         a, b = r[:-1], r[1:]
-        fin = np.isfinite(a) & np.isfinite(b)
-        jump = fin & (np.abs(a - b) > 0.15)
-        cand = np.flatnonzero(jump & (self.rng.random(len(a)) < s.mixed_pixel))
+        with np.errstate(invalid="ignore"):
+            jump = np.flatnonzero(np.abs(a - b) > 0.15)  # NaN/inf compare False
+        cand = jump[self.rng.random(len(jump)) < s.mixed_pixel]
         if not len(cand):
             return r
         out = r.copy()

@@ -54,9 +54,29 @@ from .world import World
 TS_FORMS = ("epoch", "iso")
 LOG_FORMS = ("raw", "preprocessed")
 
-# Formatting 1081 numbers per line is the writer's hot spot: look the strings up.
-_INT_STR = [str(i) for i in range(65536)]
-_M_STR = [f"{i / 1000:.3f}" if i else "0" for i in range(65536)]
+_TABLES: dict[tuple[str, str], np.ndarray] = {}
+
+
+def _table(kind: str, sep: str) -> np.ndarray:
+    """(65536, 8) uint8: the text of every value 0..65535 mm followed by `sep`, zero-padded.
+
+    Formatting ~1000 numbers per line is the writer's hot spot; looking the bytes up and
+    squeezing out the padding in numpy is ~10x faster than str.join."""
+    key = (kind, sep)
+    if key not in _TABLES:
+        tab = np.zeros((65536, 8), dtype=np.uint8)
+        for i in range(65536):
+            text = (str(i) if kind == "mm" else (f"{i / 1000:.3f}" if i else "0")) + sep
+            b = text.encode("ascii")
+            tab[i, : len(b)] = np.frombuffer(b, dtype=np.uint8)
+        _TABLES[key] = tab
+    return _TABLES[key]
+
+
+def _join(mm: np.ndarray, kind: str, sep: str) -> str:
+    """The values joined by `sep` (no trailing separator)."""
+    raw = _table(kind, sep)[mm].ravel()
+    return raw[raw != 0].tobytes()[:-1].decode("ascii")
 
 
 def format_ts(stamp_ns: int, ts_form: str, sep: str = "T") -> str:
@@ -67,9 +87,10 @@ def format_ts(stamp_ns: int, ts_form: str, sep: str = "T") -> str:
     return dt.strftime(f"%Y-%m-%d{sep}%H:%M:%S") + f".{ms % 1000:03d}"
 
 
-def _mm(ranges: np.ndarray) -> list[int]:
-    r = np.nan_to_num(ranges.astype(np.float64), nan=0.0)
-    return np.clip(np.rint(r * 1000.0), 0, 65535).astype(np.int64).tolist()
+def _mm(ranges: np.ndarray) -> np.ndarray:
+    r = np.rint(ranges.astype(np.float64) * 1000.0)
+    r[~np.isfinite(r)] = 0.0
+    return np.clip(r, 0, 65535).astype(np.int64)
 
 
 class _SensorLog:
@@ -92,15 +113,15 @@ class _SensorLog:
             ts = format_ts(scan.stamp_ns, self.ts_form, sep=" ")
             if self.log_form == "raw":
                 head = self._sick_header(scan.stamp_ns)
-                line = ts + ";" + head + ";" + ";".join(map(_INT_STR.__getitem__, mm))
+                line = ts + ";" + head + ";" + _join(mm, "mm", ";")
             else:
-                line = ts + ";" + ";".join(map(_INT_STR.__getitem__, mm))
+                line = ts + ";" + _join(mm, "mm", ";")
         else:
             ts = format_ts(scan.stamp_ns, self.ts_form, sep="T")
             if self.log_form == "raw":
-                line = "time " + ts + " " + " ".join(map(_M_STR.__getitem__, mm))
+                line = "time " + ts + " " + _join(mm, "m", " ")
             else:
-                line = ts + " " + " ".join(map(_INT_STR.__getitem__, mm))
+                line = ts + " " + _join(mm, "mm", " ")
         self.fh.write(line + "\n")
 
     def _sick_header(self, stamp_ns: int) -> str:
@@ -196,9 +217,10 @@ def _write_all(out_dir: Path, name: str, sensors: list[SensorInfo], portals: lis
                 logs[sid].write(scan)
                 events.extend(evs)
                 if rows:
-                    ft.write("".join(f"{_t(r.t_ms)},{r.track_id},{_f(r.x)},{_f(r.y)},{_f(r.vx)},{_f(r.vy)},"
-                                     f"{_f(r.heading)},{r.state}\n" for r in rows))
-                    fl.write("".join(f"{_t(t)},{p},{leg},{_f(x)},{_f(y)}\n" for t, p, leg, x, y in legs))
+                    t = _t(rows[0].t_ms)
+                    ft.write("".join(f"{t},{r.track_id},{r.x:.4f},{r.y:.4f},{r.vx:.4f},{r.vy:.4f},"
+                                     f"{r.heading:.4f},{r.state}\n" for r in rows))
+                    fl.write("".join(f"{t},{p},{leg},{x:.4f},{y:.4f}\n" for _, p, leg, x, y in legs))
         finally:
             for lg in logs.values():
                 lg.close()
