@@ -1,0 +1,179 @@
+"""The capture writer: valid indexed MCAP, schemas from schemas/, flush, rotation by size and time, retention."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+from mcap.reader import make_reader
+
+from message_examples import examples
+from peopleflow import messages
+from peopleflow.bus import Keys
+from peopleflow.io.capture import CaptureReader, capture_files, iter_raw, read_capture
+from peopleflow.io.mcap_writer import CaptureWriter, bus_channel, capture_set
+from peopleflow.io.recover import is_indexed
+from recorder_util import scan_payloads
+
+T0 = 1_800_000_000_000_000_000  # log times: receive clock
+KEYS = Keys("hall")
+
+
+def example_keys() -> dict[str, tuple[str, bytes]]:
+    """kind -> (bus key, payload) for one message of every kind."""
+    out = {}
+    for kind, msg in examples().items():
+        key = {
+            "scan": KEYS.scan("sick"), "odometry": KEYS.odom("robot"), "foreground": KEYS.foreground("sick"),
+            "background": KEYS.background("sick"), "detections": KEYS.detections, "tracks": KEYS.tracks,
+            "event": KEYS.events("enter"), "calibration": KEYS.calibration, "status": KEYS.status("fusion"),
+            "flow": KEYS.flow("fusion"), "end": KEYS.end("sick"),
+        }[kind]
+        out[kind] = (key, messages.encode(msg))
+    return out
+
+
+def test_every_kind_gets_its_channel_schema_and_bytes(tmp_path):
+    ex = example_keys()
+    with CaptureWriter(tmp_path) as w:
+        for i, (kind, (key, payload)) in enumerate(ex.items()):
+            w.write(key, payload, T0 + i, 1000 + i, bus_channel(key, kind))
+    path = tmp_path / "capture.mcap"
+    assert is_indexed(path)
+    with open(path, "rb") as fh:
+        rd = make_reader(fh)
+        summary = rd.get_summary()
+        assert summary.statistics.message_count == len(ex)
+        topics = {ch.topic: ch for ch in summary.channels.values()}
+        for kind, (key, _payload) in ex.items():
+            ch = topics[key]
+            assert ch.message_encoding == "msgpack"
+            sch = summary.schemas[ch.schema_id]
+            assert (sch.name, sch.encoding) == (kind, "jsonschema")
+            assert sch.data.decode() == messages.schema(kind).text
+        got = [(ch.topic, m.data, m.log_time, m.publish_time) for _s, ch, m in rd.iter_messages()]
+    want = [(key, payload, T0 + i, 1000 + i) for i, (key, payload) in enumerate(ex.values())]
+    assert got == want
+    # and the tolerant reader decodes them to the same dicts
+    decoded = {topic: msg for topic, msg, _t in read_capture(path)}
+    assert decoded == {key: messages.decode(p) for key, p in ex.values()}
+
+
+def test_flush_puts_everything_written_so_far_on_disk(tmp_path):
+    key = KEYS.scan("sick")
+    pays = scan_payloads("sick", 300)
+    now = [0.0]
+    w = CaptureWriter(tmp_path / "cap", flush_s=1.0, clock=lambda: now[0])
+    for i in range(200):
+        w.write(key, pays[i], T0 + i, 0, bus_channel(key, "scan"))
+    assert not w.tick()  # not yet due
+    now[0] = 1.0
+    assert w.tick()  # due: chunk closed and written
+    for i in range(200, 300):
+        w.write(key, pays[i], T0 + i, 0)
+    # What a SIGKILL would leave: the file as it is on disk now.
+    snap = tmp_path / "snap.mcap"
+    shutil.copyfile(w.path, snap)
+    w.abandon()
+    rd = CaptureReader(snap)
+    got = [m.data for m in rd]
+    assert got == pays[:200]
+    assert rd.truncated and not rd.complete
+
+
+def test_rotation_by_size_gives_closed_indexed_files_and_loses_nothing(tmp_path):
+    key, key2 = KEYS.scan("sick"), KEYS.tracks
+    pays = scan_payloads("sick", 1500)
+    ex = example_keys()
+    written = []
+    with CaptureWriter(tmp_path, rotate_mb=0.5, chunk_size=100_000) as w:
+        for i, p in enumerate(pays):
+            w.write(key, p, T0 + i * 1000, 0, bus_channel(key, "scan"))
+            written.append((key, p))
+            if i % 100 == 0:
+                w.write(key2, ex["tracks"][1], T0 + i * 1000, 0, bus_channel(key2, "tracks"))
+                written.append((key2, ex["tracks"][1]))
+    files = capture_set(tmp_path)
+    assert len(files) >= 5
+    assert [f.name for f in files[:3]] == ["capture.mcap", "capture-0001.mcap", "capture-0002.mcap"]
+    for f in files:
+        assert is_indexed(f), f
+        assert f.stat().st_size < 0.5e6 + 150_000  # the limit plus at most about one chunk
+        with open(f, "rb") as fh:  # every file names its own channels and schemas
+            s = make_reader(fh).get_summary()
+            assert {ch.topic for ch in s.channels.values()} <= {key, key2}
+            assert all(s.schemas[ch.schema_id].name in ("scan", "tracks") for ch in s.channels.values())
+    assert [(m.topic, m.data) for m in iter_raw(tmp_path)] == written
+    assert capture_files(tmp_path) == files
+
+
+def test_rotation_by_time_follows_log_time(tmp_path):
+    key = KEYS.scan("sick")
+    pays = scan_payloads("sick", 100, variants=4)
+    with CaptureWriter(tmp_path, rotate_s=3.0) as w:
+        for i, p in enumerate(pays):  # 10 messages a second for 10 s
+            w.write(key, p, T0 + i * 100_000_000, 0, bus_channel(key, "scan"))
+    files = capture_set(tmp_path)
+    assert len(files) == 4  # [0,3) [3,6) [6,9) [9,10)
+    spans = []
+    for f in files:
+        assert is_indexed(f)
+        with open(f, "rb") as fh:
+            st = make_reader(fh).get_summary().statistics
+            spans.append((st.message_start_time - T0, st.message_end_time - T0, st.message_count))
+    assert spans == [(0, 2_900_000_000, 30), (3_000_000_000, 5_900_000_000, 30),
+                     (6_000_000_000, 8_900_000_000, 30), (9_000_000_000, 9_900_000_000, 10)]
+    assert [m.data for m in iter_raw(tmp_path)] == pays
+
+
+def test_retention_keeps_the_newest_files(tmp_path):
+    key = KEYS.scan("sick")
+    pays = scan_payloads("sick", 50, variants=4)
+    with CaptureWriter(tmp_path, rotate_s=1.0, retention_files=2) as w:
+        for i, p in enumerate(pays):
+            w.write(key, p, T0 + i * 200_000_000, 0, bus_channel(key, "scan"))  # 10 s, 5 a second
+    names = [f.name for f in capture_set(tmp_path)]
+    assert names == ["capture-0008.mcap", "capture-0009.mcap"]
+    assert [m.data for m in iter_raw(tmp_path)] == pays[40:]
+
+
+def test_new_capture_replaces_an_old_one_and_resume_continues_it(tmp_path):
+    key = KEYS.scan("sick")
+    pays = scan_payloads("sick", 20, variants=2)
+    with CaptureWriter(tmp_path, rotate_s=1.0) as w:
+        for i, p in enumerate(pays[:10]):
+            w.write(key, p, T0 + i * 250_000_000, 0, bus_channel(key, "scan"))
+    first = [f.name for f in capture_set(tmp_path)]
+    assert first == ["capture.mcap", "capture-0001.mcap", "capture-0002.mcap"]
+    (tmp_path / "notes.mcap.txt").write_text("not part of the capture")
+    with CaptureWriter(tmp_path, resume=True) as w:  # a restarted recorder
+        for i, p in enumerate(pays[10:]):
+            w.write(key, p, T0 + 10**10 + i, 0, bus_channel(key, "scan"))
+    assert [f.name for f in capture_set(tmp_path)] == [*first, "capture-0003.mcap"]
+    assert [m.data for m in iter_raw(tmp_path)] == pays
+    with CaptureWriter(tmp_path) as w:  # a new run: starts over at capture.mcap
+        w.write(key, pays[0], T0, 0, bus_channel(key, "scan"))
+        assert len(w.stats.removed) == 4
+    assert [f.name for f in capture_set(tmp_path)] == ["capture.mcap"]
+    assert (tmp_path / "notes.mcap.txt").exists()
+
+
+def test_log_time_never_goes_backwards_in_a_file(tmp_path):
+    key = KEYS.scan("sick")
+    pays = scan_payloads("sick", 3, variants=1)
+    with CaptureWriter(tmp_path) as w:
+        for t, p in zip((T0 + 5, T0 + 2, T0 + 9), pays, strict=True):
+            w.write(key, p, t, 0, bus_channel(key, "scan"))
+    assert [m.log_time for m in iter_raw(tmp_path)] == [T0 + 5, T0 + 5, T0 + 9]
+
+
+@pytest.mark.parametrize("kind", ["scan", None])
+def test_unknown_kind_or_key_gets_a_schemaless_msgpack_channel(tmp_path, kind):
+    spec = bus_channel("pf/hall/whatever", None if kind is None else "nonexistent-kind")
+    assert (spec.message_encoding, spec.schema_name) == ("msgpack", "")
+    with CaptureWriter(tmp_path) as w:
+        w.write(spec.topic, b"\xc1", T0, 0, spec)
+    with open(tmp_path / "capture.mcap", "rb") as fh:
+        s = make_reader(fh).get_summary()
+    (ch,) = s.channels.values()
+    assert (ch.topic, ch.schema_id) == ("pf/hall/whatever", 0)
