@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import shutil
 import subprocess
 import sys
@@ -118,3 +119,16 @@ def test_inspect_real_logs(shared_data: Path) -> None:
     only = run("--topic", "rear_scan", str(neg))
     assert only.returncode == 0
     assert [(r["topic"], r["scans"]) for r in table(only.stdout)] == [("/rear_scan", "435")]
+
+
+def test_inspect_ros2_bag_folder(tmp_path: Path) -> None:
+    from test_readers import BASE, MS, write_bag
+
+    bag = tmp_path / "ros2_mcap"
+    write_bag(bag, "mcap", [(BASE + i * 100 * MS + 7, BASE + i * 100 * MS, [1.0] * 5) for i in range(4)])
+    res = run(str(bag))
+    assert res.returncode == 0, res.stderr
+    (row,) = table(res.stdout)
+    assert (row["topic"], row["span_ms"], row["scans"], row["interval_ms"], row["beams"]) == (
+        "/scan", "300.000", "4", "100.000", "5")
+    assert (row["from_deg"], row["to_deg"]) == (f"{math.degrees(-1.0):.2f}", f"{math.degrees(1.0):.2f}")

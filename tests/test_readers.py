@@ -201,6 +201,17 @@ def test_hokuyo_both_forms(tmp_path: Path) -> None:
     assert stats.bad == 0 and stats.beams == 721
 
 
+def test_hokuyo_space_separated_date_time_and_quoted_sick_stamp(tmp_path: Path) -> None:
+    p = tmp_path / "h.txt"
+    p.write_text("2013-07-30 14:00:00.041 1000 2000 3000\n")
+    (scan,) = read_hokuyo_text(p, beams=3)
+    assert scan.stamp_ns == 1375192800041 * MS and scan.ranges[2] == np.float32(3.0)
+    q = tmp_path / "s.csv"
+    q.write_text('"2013-07-30 14:00:00.041";1;2;3\n')
+    (scan,) = read_sick_csv(q, beams=3)
+    assert scan.stamp_ns == 1375192800041 * MS
+
+
 def test_hokuyo_units_forced(tmp_path: Path) -> None:
     p = tmp_path / "h.txt"
     p.write_text("1000 1.5 2.5 0.01\ntime 1001 1500 2500 3\n")

@@ -68,6 +68,12 @@ def parse_hokuyo_line(line: str, beams: int, units: str = "auto") -> tuple[int, 
     if len(parts) < 2:
         raise _CountError(lead - 1 + len(parts), form)
     stamp_text, tail = parts
+    if len(stamp_text) == 10 and stamp_text[4] == "-" and stamp_text[7] == "-":
+        # "YYYY-MM-DD HH:MM:SS.fff": a converter used the SICK CSV's space form; accept it
+        more = tail.split(None, 1)
+        if len(more) < 2:
+            raise _CountError(lead + len(more), form)
+        stamp_text, tail = f"{stamp_text}T{more[0]}", more[1]
     unit = ("m" if form == "raw" else "mm") if units == "auto" else units
     integers = unit == "mm"
     try:

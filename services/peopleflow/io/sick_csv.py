@@ -78,7 +78,7 @@ def parse_sick_line(line: str, beams: int) -> tuple[int, np.ndarray, str]:
     # one C call splits off the leading fields; the readings stay one string for fromstring
     parts = s.split(";", lead)
     tail = parts[lead]
-    stamp_text = parts[0].strip()
+    stamp_text = parts[0].strip().strip('"')  # spreadsheet exports may quote the date-time
     try:
         stamp = parse_stamp_ns(stamp_text)
     except ValueError:
