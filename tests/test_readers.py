@@ -587,7 +587,10 @@ def test_damaged_simulated_logs(tmp_path: Path, ts_form: str, log_form: str) -> 
         sep = ";" if sensor.model == "sick_lms1xx" else " "
         fields = lines[12].split(sep)
         damaged = list(lines)
-        damaged[5] = lines[5][: len(lines[5]) // 2]                              # line 6: truncated
+        cut = len(lines[5]) // 2
+        while lines[5][cut - 1] == sep:  # cut inside a number (a trailing ';' is tolerated)
+            cut -= 1
+        damaged[5] = lines[5][:cut]                                              # line 6: truncated
         damaged[12] = sep.join(fields[:-3] + ["x1"] + fields[-2:])                # line 13: text in a field
         damaged[20] = sep.join(lines[20].split(sep)[:-1] + ["nan"])             # line 21: NaN
         damaged[24], damaged[25] = lines[25], lines[24]                          # lines 25/26 swapped
