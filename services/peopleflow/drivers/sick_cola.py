@@ -462,7 +462,8 @@ class ScanTelegram:
         """DIST1 as float32 metres, NaN where the sensor reported 0 (no return)."""
         c = self.dist1
         raw = c.values
-        r = (raw.astype(np.float32) * np.float32(c.scale) + np.float32(c.offset)) * np.float32(0.001)
+        # In float64, rounded once to float32: the closest float32 to what the sensor meant.
+        r = ((raw * float(c.scale) + float(c.offset)) / 1000.0).astype(np.float32)
         r[raw == 0] = np.nan
         return r
 

@@ -165,6 +165,9 @@ class FakeServer:
         self._refuse_until = 0.0
         self._pty_master: int | None = None
         self.t0 = time.monotonic()
+        # Cleared: connections are served but no scan is streamed until it is set again.
+        self.streaming_allowed = asyncio.Event()
+        self.streaming_allowed.set()
 
     # -- lifecycle ---------------------------------------------------------------
 
@@ -322,6 +325,9 @@ class Ticker:
 
     def __init__(self, rate: float):
         self.period = 1.0 / rate
+        self.next = time.monotonic()
+
+    def restart(self) -> None:
         self.next = time.monotonic()
 
     async def wait(self) -> None:

@@ -138,6 +138,9 @@ class FakeHokuyo(FakeServer):
         remaining = req.remaining
         try:
             while not conn.closed:
+                if not self.streaming_allowed.is_set():
+                    await self.streaming_allowed.wait()
+                    ticker.restart()
                 if not conn.stalled:
                     mm, inten = self.scan_values(req)
                     stamp = self.clock.now()

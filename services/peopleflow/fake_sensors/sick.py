@@ -217,6 +217,9 @@ class FakeSick(FakeServer):
         ticker = Ticker(self.rate if self.rate > 0 else 50.0)
         try:
             while not conn.closed:
+                if not self.streaming_allowed.is_set():
+                    await self.streaming_allowed.wait()
+                    ticker.restart()
                 payload = None if conn.stalled else self.next_payload()
                 if payload is not None:
                     ident = self.replay_index - 1 if self.replay else self.last_stamp_us

@@ -143,9 +143,18 @@ async def main(ctx: ServiceContext, sensor: Sensor) -> int:
     timer = None
     if ctx.options.duration:
         timer = asyncio.get_running_loop().call_later(ctx.options.duration, stop.set)
+
+    async def refresh() -> None:
+        # Counters also move without scans (reconnects, stalls): keep the status current.
+        while True:
+            await asyncio.sleep(COUNTER_PERIOD_S)
+            update_counters(force=True)
+
+    refresher = asyncio.ensure_future(refresh())
     try:
         await client.run(stop)
     finally:
+        refresher.cancel()
         if timer is not None:
             timer.cancel()
         update_counters(force=True)
