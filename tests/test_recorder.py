@@ -1,0 +1,170 @@
+"""The recorder as a real process on the real bus: every kind on its channel with its schema, bytes as
+published, bad payloads kept and reported, CSVs live, Foxglove mirror, acks, end-of-run and SIGTERM."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+import time
+
+from mcap.reader import make_reader
+
+from busutil import free_port, isolated_env, unique_site_name
+from message_examples import examples
+from peopleflow import graph, messages
+from peopleflow.bus import Bus
+from peopleflow.config import load_site
+from peopleflow.io.capture import read_capture
+from peopleflow.io.recover import is_indexed
+from peopleflow.services.recorder import kind_of_key
+from recorder_util import scan_payloads, start_recorder, write_site
+
+
+def key_for(keys, kind: str, msg: dict) -> str:
+    return {
+        "scan": keys.scan(msg.get("sensor", "x")),
+        "odometry": keys.odom(msg.get("sensor", "x")),
+        "foreground": keys.foreground(msg.get("sensor", "x")),
+        "background": keys.background(msg.get("sensor", "x")),
+        "detections": keys.detections,
+        "tracks": keys.tracks,
+        "event": keys.events(msg.get("event", "x")),
+        "calibration": keys.calibration,
+        "status": keys.status(msg.get("service", "x")),
+        "flow": keys.flow(msg.get("service", "x")),
+        "end": keys.end("someone"),
+    }[kind]
+
+
+def test_kind_of_key_follows_the_bus_layout():
+    assert kind_of_key("sensor/sick/scan") == "scan"
+    assert kind_of_key("sensor/sick/odom") == "odometry"
+    assert kind_of_key("events/enter") == "event"
+    assert kind_of_key("status/fusion") == "status"
+    assert kind_of_key("tracks") == "tracks"
+    assert kind_of_key("elsewhere/x") is None
+
+
+async def publish_ends(bus, site, last_seq=0):
+    for name in graph.producers(site):
+        bus.publisher(bus.keys.end(name)).put(
+            messages.make("end", name, 0, time.time_ns(), stream="x", last_seq=last_seq))
+
+
+async def test_every_kind_is_recorded_on_its_channel_with_its_schema(tmp_path, monkeypatch):
+    name = unique_site_name("rec")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    monkeypatch.setenv("PEOPLEFLOW_BUS", endpoint)
+    site_path = write_site(tmp_path, name, sensors=("sick", "hokuyo"))
+    site = load_site(site_path)
+    out = tmp_path / "out"
+    async with Bus(site, "test", listen=True) as bus:
+        proc = start_recorder(site_path, out, isolated_env(endpoint))
+        try:
+            assert not await bus.wait_for_services(["recorder"], timeout=30), "recorder never came up"
+            sent: dict[str, bytes] = {}
+            for kind, msg in examples().items():
+                key = key_for(bus.keys, kind, msg)
+                payload = messages.encode(msg)
+                bus.publisher(key).put_bytes(payload)
+                sent[key] = payload
+            bad_key = bus.keys.tracks
+            bus.publisher(bad_key).put_bytes(b"\xc1\xc1 garbage")
+            bus.publisher(bad_key).put_bytes(b"\xc1 more garbage")
+            await asyncio.sleep(0.3)
+            await publish_ends(bus, site)
+            stdout, stderr = await asyncio.to_thread(proc.communicate, timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert proc.returncode == 0, stderr  # it ended by itself after every producer's end marker
+    capture = out / "capture.mcap"
+    assert is_indexed(capture)
+    with open(capture, "rb") as fh:
+        rd = make_reader(fh)
+        summary = rd.get_summary()
+        by_topic: dict[str, list[bytes]] = {}
+        for _s, ch, m in rd.iter_messages():
+            by_topic.setdefault(ch.topic, []).append(m.data)
+        channels = {ch.topic: ch for ch in summary.channels.values()}
+    for kind, msg in examples().items():
+        key = key_for(bus.keys, kind, msg)
+        ch = channels[key]
+        assert ch.message_encoding == "msgpack"
+        sch = summary.schemas[ch.schema_id]
+        assert (sch.name, sch.encoding, sch.data.decode()) == (kind, "jsonschema", messages.schema(kind).text)
+        assert sent[key] in by_topic[key], f"{kind}: payload not recorded byte for byte"
+    # scans: exactly one channel per sensor whose topic ends in /<id>/scan
+    assert [t for t in channels if t.endswith("/sick/scan")] == [bus.keys.scan("sick")]
+    # bad payloads are kept raw, reported once per key
+    assert b"\xc1\xc1 garbage" in by_topic[bad_key] and b"\xc1 more garbage" in by_topic[bad_key]
+    assert stderr.count(f"recorder: {bad_key}:") == 1, stderr
+    # the recorder's own status is in the record, as everything that crossed the bus
+    assert bus.keys.status("recorder") in channels
+    # Foxglove mirror channels
+    fox = {ch.topic: summary.schemas[ch.schema_id].name for ch in channels.values() if ch.message_encoding == "json"}
+    assert fox == {"foxglove/scan/sick": "foxglove.LaserScan", "foxglove/tf": "foxglove.FrameTransform",
+                   "foxglove/people": "foxglove.SceneUpdate"}
+    scan = json.loads(by_topic["foxglove/scan/sick"][0])
+    assert scan["frame_id"] == "sick" and len(scan["ranges"]) == 1081
+    assert scan["start_angle"] == examples()["scan"]["angle_min"]
+    tfs = [json.loads(d) for d in by_topic["foxglove/tf"]]
+    hok = [t for t in tfs if t["child_frame_id"] == "hokuyo"]
+    assert hok[0]["translation"]["x"] == 1.0  # from the site file's pose
+    assert hok[-1]["translation"]["x"] == 12.31  # from the calibration message
+    people = json.loads(by_topic["foxglove/people"][0])
+    assert [e["id"] for e in people["entities"]] == ["track-7"]
+    # CSVs were written live from the messages
+    assert (out / "tracks.csv").read_text().splitlines() == [
+        "t_ms,track_id,x_m,y_m,vx_mps,vy_mps,heading_rad,state",
+        "1375192800041,7,1.0000,2.0000,0.5000,0.0000,0.0000,walk",
+    ]
+    assert (out / "events.csv").read_text().splitlines()[1] == "1375192800041,7,enter,1.0000,2.0000,3.1416,west"
+    assert (out / "detections.csv").read_text().splitlines()[1] == "1375192800041,1.0000,2.0000,0.9000"
+
+
+async def test_acks_cover_every_scan_and_a_sigterm_closes_the_capture(tmp_path, monkeypatch):
+    name = unique_site_name("ack")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    monkeypatch.setenv("PEOPLEFLOW_BUS", endpoint)
+    site_path = write_site(tmp_path, name)
+    site = load_site(site_path)
+    out = tmp_path / "out"
+    n = 3000
+    pays = scan_payloads("sick", n)
+    stream = graph.scan_stream("sick")
+    async with Bus(site, "test", listen=True) as bus:
+        flows = bus.subscribe(bus.keys.flow("recorder"))
+        proc = start_recorder(site_path, out, isolated_env(endpoint))
+        try:
+            assert not await bus.wait_for_services(["recorder"], timeout=30), "recorder never came up"
+            pub = bus.publisher(bus.keys.scan("sick"))
+            acked = -1
+
+            def read_acks():
+                nonlocal acked
+                for _k, p in flows.drain_nowait():
+                    acked = max(acked, messages.decode(p)["acked"].get(stream, -1))
+
+            for i, p in enumerate(pays):
+                while i - acked > 256:  # the --fast window: never more than 256 ahead of the recorder
+                    read_acks()
+                    await asyncio.sleep(0.001)
+                pub.put_bytes(p)
+            async with asyncio.timeout(20):
+                while acked < n - 1:
+                    read_acks()
+                    await asyncio.sleep(0.005)
+            # no end markers: a live run, stopped by the supervisor
+            proc.send_signal(signal.SIGTERM)
+            _stdout, stderr = await asyncio.to_thread(proc.communicate, timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert proc.returncode == 0, stderr
+    assert is_indexed(out / "capture.mcap")
+    seqs = [m["seq"] for _t, m, _l in read_capture(out, kinds=["scan"])]
+    assert seqs == list(range(n))
