@@ -46,8 +46,8 @@ def write_logs(folder: Path, minutes: float, sensors: int, rate_hz: float = 25.0
     return site, total
 
 
-def tree_rss_kb(root_pid: int) -> int:
-    """Sum of VmRSS of a process and all its descendants (Linux /proc)."""
+def tree_rss_kb(root_pid: int, per_process: dict[str, int] | None = None) -> int:
+    """Sum of VmRSS of a process and all its descendants (Linux /proc); per_process keeps each one's peak."""
     children: dict[int, list[int]] = {}
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
@@ -65,10 +65,31 @@ def tree_rss_kb(root_pid: int) -> int:
         try:
             for line in Path(f"/proc/{pid}/status").read_text().splitlines():
                 if line.startswith("VmRSS:"):
-                    total += int(line.split()[1])
-        except OSError:
+                    kb = int(line.split()[1])
+                    total += kb
+                    if per_process is not None:
+                        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+                        name = argv[argv.index(b"service") + 1].decode() if b"service" in argv else "run"
+                        per_process[name] = max(per_process.get(name, 0), kb)
+        except (OSError, ValueError):
             pass
     return total
+
+
+def steady_rate(out: Path) -> tuple[int, float]:
+    """Scans in the capture and the rate between the first and the last one recorded (start-up excluded)."""
+    from mcap.reader import make_reader
+
+    n, first, last = 0, None, None
+    for path in sorted(out.glob("capture*.mcap")):
+        with path.open("rb") as f:
+            for _schema, channel, message in make_reader(f).iter_messages():
+                if channel.topic.endswith("/scan") and channel.message_encoding == "msgpack":
+                    n += 1
+                    first = message.log_time if first is None else min(first, message.log_time)
+                    last = message.log_time if last is None else max(last, message.log_time)
+    span = (last - first) / 1e9 if n > 1 else float("nan")
+    return n, n / span if span else float("nan")
 
 
 def main() -> int:
@@ -89,13 +110,13 @@ def main() -> int:
             argv.append("--record-only")
         t = time.time()
         proc = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        peak, samples = 0, []
+        peak, samples, per_process = 0, [], {}
         stop = threading.Event()
 
         def sample() -> None:
             nonlocal peak
             while not stop.is_set():
-                rss = tree_rss_kb(proc.pid)
+                rss = tree_rss_kb(proc.pid, per_process)
                 peak = max(peak, rss)
                 samples.append((time.time() - t, rss))
                 time.sleep(0.5)
@@ -113,7 +134,10 @@ def main() -> int:
         size = sum(p.stat().st_size for p in (folder / "out").glob("*.mcap"))
         print(f"graph: {'full' if args.full else 'capture only (replayers -> bus -> recorder)'}")
         print(f"wall time: {wall:.1f} s including start-up and drain")
-        print(f"throughput: {total / wall:,.0f} scans/s end to end ({total * 1081 * 4 / wall / 1e6:.1f} MB/s of ranges)")
+        recorded, rate = steady_rate(folder / "out")
+        print(f"recorded: {recorded} of {total} scans")
+        print(f"throughput: {rate:,.0f} scans/s end to end into the recorder, first to last scan "
+              f"({total / wall:,.0f} scans/s over the whole command)")
         print(f"capture: {size / 1e6:.1f} MB")
         third = len(samples) // 3
         if third:
@@ -123,7 +147,7 @@ def main() -> int:
                   f"last third {late / 1024:.0f} MiB")
         else:
             print(f"memory: peak {peak / 1024:.0f} MiB")
-        print(err.strip().splitlines()[-1] if err.strip() else "")
+        print("peak RSS per process: " + ", ".join(f"{k} {v / 1024:.0f} MiB" for k, v in sorted(per_process.items())))
     return 0
 
 
