@@ -10,9 +10,9 @@ import time
 from pathlib import Path
 
 import pytest
-from busutil import PEOPLEFLOW, free_port, isolated_env
 from mcap.reader import make_reader
 
+from busutil import PEOPLEFLOW, free_port, isolated_env
 from peopleflow import messages
 from peopleflow.bus import Bus
 from peopleflow.config import load_site
