@@ -86,7 +86,7 @@ class BackgroundDetector:
         from .background import fit
 
         inc = float(angles[1] - angles[0]) if len(angles) > 1 else 0.0
-        self.model = fit(np.stack(self._learning), float(angles[0]), inc, range_max=self.range_max)
+        self.model = fit(np.stack(self._learning), float(angles[0]), inc, range_max=self.range_max, unknown_fraction=0.95)
         self._learning = []
 
     def detect(self, ranges: np.ndarray, angles: np.ndarray) -> Detection:

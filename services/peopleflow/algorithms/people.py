@@ -17,7 +17,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from .meanshift import mean_shift
 
@@ -25,12 +24,13 @@ from .meanshift import mean_shift
 @dataclass(frozen=True)
 class ClusterParams:
     leg_bandwidth_m: float = 0.15  # level 1 kernel radius
-    person_bandwidth_m: float = 0.40  # level 2 kernel radius
-    max_leg_distance_m: float = 0.65  # two legs farther apart are two people
+    person_bandwidth_m: float = 0.70  # level 2 kernel radius
+    max_leg_distance_m: float = 0.85  # two legs farther apart are two people
     min_leg_points: int = 2  # leg clusters with fewer points are dropped
     one_leg_score: float = 0.6  # score of a person seen with one leg (x mean point score)
     two_leg_score: float = 1.0
-    prior_gate_m: float = 0.45  # group separation: a leg within this of a prediction joins it
+    prior_gate_m: float = 0.50  # group separation: a person hypothesis this near a prediction is its
+    single_leg_cost_m: float = 0.25  # extra cost of explaining a track by one leg, not two
 
 
 @dataclass
@@ -112,7 +112,15 @@ def _person(legs: list[Leg], members: list[int], p: ClusterParams, prior: int = 
 
 
 def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarray | None = None) -> list[Person]:
-    """Level 2: legs into people of one or two legs (optionally guided by track predictions)."""
+    """Level 2: legs into people of one or two legs (optionally guided by track predictions).
+
+    With priors (predicted positions of tracked people), each prior first takes the
+    person hypothesis that fits it best: a pair of legs (at most a stride apart) whose
+    centre is near the prediction, or a single leg near it at a cost `single_leg_cost_m`
+    higher (so one person's two legs stay one person); hypotheses are taken greedily,
+    cheapest first, each leg and prior once. The legs left over are grouped by the
+    restricted mean shift.
+    """
     p = p or ClusterParams()
     if not legs:
         return []
@@ -121,24 +129,29 @@ def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarr
     free = np.ones(len(legs), dtype=bool)
     if priors is not None and len(priors):
         pr = np.asarray(priors, dtype=np.float64).reshape(-1, 2)
-        # each prior has two slots; a slot takes one leg within the gate
-        slots = np.repeat(pr, 2, axis=0)
-        cost = np.hypot(*(xy[:, None, :] - slots[None, :, :]).transpose(2, 0, 1))
-        big = 1e6
-        c = np.where(cost <= p.prior_gate_m, cost, big)
-        # the second slot costs a bit more so one leg goes to the nearest prior first
-        c[:, 1::2] += np.where(c[:, 1::2] < big, 0.05, 0.0)
-        rows, cols = linear_sum_assignment(c)
-        claimed: dict[int, list[int]] = {}
-        for r, s in zip(rows, cols, strict=True):
-            if c[r, s] < big:
-                claimed.setdefault(s // 2, []).append(int(r))
-        for t, members in sorted(claimed.items()):
-            members.sort(key=lambda i, t=t: float(np.hypot(*(xy[i] - pr[t]))))
-            for grp in _split_group(members, xy, p.max_leg_distance_m):
-                people.append(_person(legs, grp, p, prior=t))
-                free[grp] = False
-                break  # the rest (a far second leg) goes back to the free pool
+        d1 = np.hypot(*(xy[:, None, :] - pr[None, :, :]).transpose(2, 0, 1))  # (L, K)
+        cand: list[tuple[float, int, tuple[int, ...]]] = []
+        for i, k in zip(*np.nonzero(d1 <= p.prior_gate_m + 0.5 * p.max_leg_distance_m), strict=True):
+            if d1[i, k] <= p.prior_gate_m:
+                cand.append((float(d1[i, k]) + p.single_leg_cost_m, int(k), (int(i),)))
+        near = [np.flatnonzero(d1[:, k] <= p.prior_gate_m + 0.5 * p.max_leg_distance_m) for k in range(len(pr))]
+        for k, idx in enumerate(near):
+            for a in range(len(idx)):
+                for b in range(a + 1, len(idx)):
+                    i, j = int(idx[a]), int(idx[b])
+                    if np.hypot(*(xy[i] - xy[j])) > p.max_leg_distance_m:
+                        continue
+                    c = float(np.hypot(*(0.5 * (xy[i] + xy[j]) - pr[k])))
+                    if c <= p.prior_gate_m:
+                        cand.append((c, k, (i, j)))
+        cand.sort()
+        used_prior: set[int] = set()
+        for _c, k, members in cand:
+            if k in used_prior or not all(free[i] for i in members):
+                continue
+            used_prior.add(k)
+            free[list(members)] = False
+            people.append(_person(legs, list(members), p, prior=k))
     rest = np.flatnonzero(free)
     if len(rest):
         labels, _ = mean_shift(xy[rest], p.person_bandwidth_m)

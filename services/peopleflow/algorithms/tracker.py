@@ -52,9 +52,9 @@ class TrackerParams:
     report_unseen_s: float = 1.5  # confirmed tracks unseen longer than this are not reported
     coast_decay_s: float = 2.0
     birth_min_score: float = 0.3
-    birth_clearance_m: float = 0.45  # no birth this close to an existing track
-    merge_m: float = 0.25  # two tracks this close for merge_s are one person
-    merge_s: float = 0.6
+    birth_clearance_m: float = 0.60  # no birth this close to an existing track
+    merge_m: float = 0.35  # two tracks this close for merge_s are one person
+    merge_s: float = 0.8
     q_accel: float = 3.0  # white-acceleration process noise, m^2/s^3
     r_meas_m: float = 0.08
     init_speed_std: float = 1.0

@@ -1,0 +1,97 @@
+"""Score the detection-and-tracking chain on simulated halls with ground truth.
+
+Simulates several seeds of a preset (default: the crossroads hall, two sensors), runs
+the algorithms in one process (no bus: peopleflow.algorithms.pipeline, fed in
+reference-time order as a --fast replay is) with the true calibration and background
+models fitted on each sensor's own scans (what `peopleflow calibrate` saves), and prints
+per seed: MOTA / MOTP / ID switches at 0.5 m, enter/exit F1, walk/stop accuracy,
+detection AP and the clustering time per frame.
+
+    .venv/bin/python tools/eval_sim.py --seeds 1 2 3 --duration 300
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from peopleflow import evaluation as ev
+from peopleflow.algorithms.background import fit
+from peopleflow.algorithms.detectors import make_detector
+from peopleflow.algorithms.pipeline import Chain, Params, SensorCal, SensorStage, run_scans
+from peopleflow.sim import presets, simulate
+
+
+def chain_for(result, params: Params | None = None) -> Chain:
+    params = params or Params()
+    stages = {}
+    for s in result.sensors:
+        stack = np.stack([sc.ranges for sc in result.scans[s.id]])
+        bg = fit(stack, s.angle_min, s.angle_increment, range_max=s.range_max, unknown_fraction=0.95)
+        det = make_detector("background", params.fusion_table, bg, s.range_max)
+        stages[s.id] = SensorStage(s.id, det, SensorCal(s.x, s.y, s.yaw, s.time_offset_ms))
+    portals = [(p.name, p.polygon) for p in result.portals]
+    return Chain(stages, result.sensors[0].id, portals, params)
+
+
+def evaluate(result, chain: Chain, threshold: float = 0.5) -> dict[str, float]:
+    truth = ev.frames_from_rows(result.truth_tracks)
+    hyp = ev.frames_from_rows(chain.tracks)
+    mot = ev.clear_mot(truth, hyp, threshold)
+    dets: dict[float, list[ev.Obj]] = {}
+    for d in chain.detections:
+        dets.setdefault(d.t_ms, []).append(ev.Obj(-1, d.x, d.y, "", d.score))
+    det = ev.detection_ap(truth, dets, threshold)
+    tev = [ev.EventRec(e.t_ms, e.track_id, e.event, e.x, e.y, e.portal) for e in result.truth_events]
+    hev = [ev.EventRec(e.t_ns / 1e6, e.track_id, e.event, e.x, e.y, e.portal) for e in chain.events]
+    es = ev.event_scores(tev, hev)
+    return dict(
+        mota=mot.mota, motp=mot.motp, idsw=mot.id_switches, fp=mot.false_positives, miss=mot.misses,
+        gt=mot.gt, truth_ids=mot.truth_ids, hyp_ids=mot.hyp_ids, state_acc=mot.state_accuracy,
+        enter_exit_f1=es.f1(("enter", "exit")), walk_stop_f1=es.f1(("walk", "stop")),
+        ap=det.ap, det_recall=det.recall, det_precision=det.precision,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--preset", default="hall")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--duration", type=float, default=180.0)
+    ap.add_argument("--crowd", type=float, default=1.0, help="arrival rate factor")
+    ap.add_argument("--threshold", type=float, default=0.5)
+    ap.add_argument("--out", type=Path, help="write each seed's CSVs below this folder")
+    args = ap.parse_args(argv)
+    print(f"{'seed':>4} {'MOTA':>6} {'MOTP':>5} {'IDsw':>4} {'FP':>5} {'miss':>5} {'GT':>6} {'ids t/h':>8} "
+          f"{'ent/ex F1':>9} {'w/s F1':>6} {'state':>6} {'AP':>5} {'ms/frame':>8}")
+    rows = []
+    for seed in args.seeds:
+        sc = presets.get(args.preset, crowd=args.crowd)
+        result = simulate(sc, args.duration, seed=seed)
+        chain = chain_for(result)
+        t0 = time.perf_counter()
+        run_scans(chain, result.scans)
+        dt = time.perf_counter() - t0
+        m = evaluate(result, chain, args.threshold)
+        m["ms_per_frame"] = 1e3 * dt / max(chain.frames, 1)
+        rows.append(m)
+        if args.out:
+            from peopleflow.algorithms.pipeline import write_csvs
+
+            write_csvs(chain, args.out / f"seed{seed}")
+        print(f"{seed:>4} {m['mota']:6.3f} {m['motp']:5.3f} {m['idsw']:4d} {m['fp']:5d} {m['miss']:5d} {m['gt']:6d} "
+              f"{m['truth_ids']:>3}/{m['hyp_ids']:<4} {m['enter_exit_f1']:9.3f} {m['walk_stop_f1']:6.3f} "
+              f"{m['state_acc']:6.3f} {m['ap']:5.3f} {m['ms_per_frame']:8.2f}", flush=True)
+    if len(rows) > 1:
+        mean = {k: float(np.mean([r[k] for r in rows])) for k in ("mota", "enter_exit_f1", "state_acc", "ap")}
+        print(f"mean MOTA {mean['mota']:.3f}  enter/exit F1 {mean['enter_exit_f1']:.3f}  "
+              f"state accuracy {mean['state_acc']:.3f}  AP {mean['ap']:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
