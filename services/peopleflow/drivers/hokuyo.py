@@ -182,7 +182,7 @@ def _find_echo(lines: list[bytes], text: str, command: bool = True) -> int | Non
     """Index of the line holding the echo `text` and followed by a status line, else None.
 
     Command echoes must end the line (garbage may precede them); scan echoes carry a
-    remaining-count after the prefix. The first line is tried first, then the last match.
+    remaining-count after the prefix.
     """
     key = text.encode()
 
@@ -192,8 +192,7 @@ def _find_echo(lines: list[bytes], text: str, command: bool = True) -> int | Non
             return False
         return i + 1 >= len(lines) or len(lines[i + 1]) in (1, 3)
 
-    if lines and hit(0) and lines[0].startswith(key):
-        return 0
+    # The last one: a scan cut short is followed, in the same block, by the next one.
     for i in range(len(lines) - 1, -1, -1):
         if hit(i):
             return i

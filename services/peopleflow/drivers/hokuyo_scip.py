@@ -324,6 +324,6 @@ def encode_scan(req: ScanRequest, remaining: int, timestamp_ms: int, distances: 
 
 def ranges_m(distances: np.ndarray, params: Params) -> np.ndarray:
     """Raw millimetres -> float32 metres with NaN for error codes (< DMIN) and > DMAX."""
-    r = distances.astype(np.float32) * np.float32(0.001)
+    r = (distances / 1000.0).astype(np.float32)  # rounded once: the float32 closest to the mm value
     r[(distances < params.dmin) | (distances > params.dmax)] = np.nan
     return r

@@ -92,7 +92,11 @@ class DeviceClock:
         self.origin = time.monotonic()
 
     def now(self) -> int:
-        return int(self.start + (time.monotonic() - self.origin) * self.rate * self.tps) % self.modulus
+        return self.at(time.monotonic())
+
+    def at(self, mono: float) -> int:
+        """The counter at monotonic time `mono` (a scan's scheduled time, not when the loop got to it)."""
+        return int(self.start + max(0.0, mono - self.origin) * self.rate * self.tps) % self.modulus
 
 
 @dataclass
@@ -326,14 +330,16 @@ class Ticker:
     def __init__(self, rate: float):
         self.period = 1.0 / rate
         self.next = time.monotonic()
+        self.current = self.next  # scheduled time of the tick being served
 
     def restart(self) -> None:
-        self.next = time.monotonic()
+        self.next = self.current = time.monotonic()
 
     async def wait(self) -> None:
         self.next += self.period
+        self.current = self.next
         delay = self.next - time.monotonic()
         if delay < -1.0:  # fell far behind (suspended): restart the schedule
-            self.next = time.monotonic()
+            self.restart()
             delay = 0.0
         await asyncio.sleep(max(0.0, delay))

@@ -108,10 +108,10 @@ class FakeHokuyo(FakeServer):
         else:
             self._answer(conn, line, "0E")
 
-    def scan_values(self, req: scip.ScanRequest) -> tuple[np.ndarray, np.ndarray | None]:
+    def scan_values(self, req: scip.ScanRequest, stamp_ms: int) -> tuple[np.ndarray, np.ndarray | None]:
         p = self.params
         n = p.amax - p.amin + 1
-        mm = self.scene.ranges_mm(self.clock.now() / 1000.0, p.angle(p.amin), p.angle(1) - p.angle(0), n)
+        mm = self.scene.ranges_mm(stamp_ms / 1000.0, p.angle(p.amin), p.angle(1) - p.angle(0), n)
         mm[mm == 0] = 1  # no return: a UTM-30LX error code below DMIN
         mm = mm[req.start - p.amin : req.end - p.amin + 1]
         c = max(1, req.cluster)
@@ -142,8 +142,8 @@ class FakeHokuyo(FakeServer):
                     await self.streaming_allowed.wait()
                     ticker.restart()
                 if not conn.stalled:
-                    mm, inten = self.scan_values(req)
-                    stamp = self.clock.now()
+                    stamp = self.clock.at(ticker.current)
+                    mm, inten = self.scan_values(req, stamp)
                     if self.record:
                         self.sent[stamp] = (mm, inten)
                     left = max(0, remaining - 1) if req.remaining else 0

@@ -166,7 +166,7 @@ class FakeSick(FakeServer):
 
     # -- scans ------------------------------------------------------------------------
 
-    def next_payload(self, method: str = "sSN") -> bytes | None:
+    def next_payload(self, method: str = "sSN", when: float | None = None) -> bytes | None:
         if self.replay:
             if self.replay_index >= len(self.replay):
                 if not self.loop_replay:
@@ -175,15 +175,16 @@ class FakeSick(FakeServer):
             p = self.replay[self.replay_index]
             self.replay_index += 1
             return p
-        return cola.encode_scandata(self.synthetic(), self.binary, method)
+        return cola.encode_scandata(self.synthetic(when), self.binary, method)
 
-    def synthetic(self) -> cola.ScanTelegram:
+    def synthetic(self, when: float | None = None) -> cola.ScanTelegram:
+        """A scan taken at monotonic time `when` (default now), sent 3 ms later."""
         n = max(2, int(self.beams))
         step = round(2_700_000 / (n - 1))
         start = -450_000
-        now_us = self.clock.now()
+        now_us = self.clock.now() if when is None else self.clock.at(when + 0.003)
         self.last_stamp_us = (now_us - 3000) & 0xFFFFFFFF
-        mm = self.scene.ranges_mm(self.clock_seconds(), math.radians(start / 1e4 - 90), math.radians(step / 1e4), n)
+        mm = self.scene.ranges_mm(now_us / 1e6, math.radians(start / 1e4 - 90), math.radians(step / 1e4), n)
         mm = np.clip(mm, 0, 65535).astype(np.uint16)
         self.scan_counter = (self.scan_counter + 1) & 0xFFFF
         self.telegram_counter = (self.telegram_counter + 1) & 0xFFFF
@@ -197,9 +198,6 @@ class FakeSick(FakeServer):
             rssi = np.where(mm > 0, 200 - np.minimum(mm // 100, 150), 0).astype(np.uint8)
             t.channels8.append(cola.Channel("RSSI1", 1.0, 0.0, start, step, rssi, 8))
         return t
-
-    def clock_seconds(self) -> float:
-        return self.clock.now() / 1e6
 
     def corrupt(self, telegram: bytes) -> bytes:
         bad = bytearray(telegram)
@@ -220,7 +218,7 @@ class FakeSick(FakeServer):
                 if not self.streaming_allowed.is_set():
                     await self.streaming_allowed.wait()
                     ticker.restart()
-                payload = None if conn.stalled else self.next_payload()
+                payload = None if conn.stalled else self.next_payload(when=ticker.current)
                 if payload is not None:
                     ident = self.replay_index - 1 if self.replay else self.last_stamp_us
                     if not self.send_telegram(conn, cola.frame(payload, self.binary), self.corrupt, ident):
