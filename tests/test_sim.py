@@ -225,8 +225,11 @@ def test_truth_events_and_tracks(hall_run):
     by_track = defaultdict(list)
     for r in res.truth_tracks:
         by_track[r.track_id].append(r)
-    stops = [r for r in res.truth_tracks if r.state == "stop"]
-    assert stops and max(math.hypot(r.vx, r.vy) for r in stops) < 0.35
+    # State follows speed, with hysteresis and a 0.3 s persistence (so a few rows lag).
+    stop_speed = np.array([math.hypot(r.vx, r.vy) for r in res.truth_tracks if r.state == "stop"])
+    walk_speed = np.array([math.hypot(r.vx, r.vy) for r in res.truth_tracks if r.state == "walk"])
+    assert len(stop_speed) > 100 and np.mean(stop_speed < 0.35) > 0.97
+    assert np.mean(walk_speed > 0.2) > 0.97
     walks = [r for r in res.truth_tracks if r.state == "walk" and math.hypot(r.vx, r.vy) > 0.5]
     err = [abs(math.remainder(r.heading - math.atan2(r.vy, r.vx), 2 * math.pi)) for r in walks]
     assert np.median(err) < 0.1
@@ -379,3 +382,23 @@ def test_simulate_command_bad_input(tmp_path: Path, capsys):
     assert main(["simulate", str(bad), "--duration", "1", "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "bad.toml" in err[0] and "sim" in err[0]
+
+
+def test_nobody_walks_through_walls(hall_run):
+    world = hall_run.world
+    assert world.floor
+    xy = np.array([(r.x, r.y) for r in hall_run.truth_tracks])
+    assert np.all(world.on_floor(xy[:, 0], xy[:, 1]))
+
+
+def test_windowed_leg_casting_matches_brute_force():
+    spec = SensorSpec("s", "sick_lms1xx", 1.0, -2.0, 0.7)
+    lid = Lidar(spec, World(segments=np.zeros((0, 4))), 0, np.random.default_rng(0))
+    rng = np.random.default_rng(4)
+    centres = rng.uniform(-6, 6, (60, 2))
+    radii = rng.uniform(0.05, 0.3, 60)
+    d, idx = lid._legs(centres, radii)
+    d_ref, idx_ref = ray_circles(spec.x, spec.y, lid.world_angles, centres, radii)
+    assert np.allclose(d[np.isfinite(d_ref)], d_ref[np.isfinite(d_ref)])
+    assert np.array_equal(np.isfinite(d), np.isfinite(d_ref))
+    assert np.array_equal(idx, idx_ref)

@@ -15,8 +15,10 @@
   other swings from behind to `step/2` ahead of the body (smoothstep in the distance walked),
   then they swap: legs alternate and the standing leg stays put. Step length grows with speed
   (~0.65 m at 1.3 m/s). When a person stops, the feet settle beside each other and stay.
-- Truth state: `walk`/`stop` from the body speed with hysteresis (stop below 0.2 m/s, walk
-  above 0.35 m/s); heading is the walking direction, kept while stopped.
+- Truth state: `walk`/`stop` from the body speed with hysteresis: walk as soon as the speed
+  exceeds 0.35 m/s; stop once it stays below 0.2 m/s for 0.3 s (or drops below 0.1 m/s), so
+  slowing or jostled people do not flicker. Heading is the walking direction, kept while
+  stopped.
 
 `advance(t)` returns the truth events (enter, exit, walk, stop) it produced; `snapshot()`
 gives the rows of the truth tracks; `leg_circles()` the circles the sensors see.
@@ -29,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import nearest_on_segments, point_in_polygon
+from .geometry import box_segments, nearest_on_segments, point_in_polygon
 from .scenario import Scenario
 
 _STOP_BELOW = 0.2
@@ -38,6 +40,8 @@ _TAU = 0.5  # s, relaxation towards the desired velocity
 _BODY_R = 0.25  # m, personal radius for avoidance
 _HIP = 0.10  # m, half the lateral distance between the legs
 _DYN_DT = 0.1  # s, period of decisions and forces
+_CLEAR = 0.15  # m, closest a body centre comes to a wall
+_PERSIST = 0.3  # s, a motion state change must hold this long
 
 
 @dataclass
@@ -69,7 +73,10 @@ class Crowd:
         self.rng = rng
         self.t = start_s
         self.next_id = 1
-        self.obstacles = scenario.world.obstacle_segments()
+        # People avoid walls, obstacles and the sensors' housings (not seen by the lasers,
+        # which sit inside them).
+        housings = [box_segments(sp.x - 0.12, sp.y - 0.12, sp.x + 0.12, sp.y + 0.12) for sp in scenario.sensors]
+        self.obstacles = np.vstack([scenario.world.obstacle_segments(), *housings])
         self.n = 0
         cap = 16
         self._alloc(cap)
@@ -79,6 +86,7 @@ class Crowd:
         self.rate = rate
         self.next_arrival = start_s + (rng.exponential(1.0 / rate) if rate > 0 else math.inf)
         self.next_dyn = start_s
+        self.queue: list[tuple] = []  # group members waiting to come through the portal
         self._weights = np.array([p.weight for p in scenario.portals], dtype=np.float64)
 
     # ----------------------------------------------------------------- storage
@@ -107,6 +115,7 @@ class Crowd:
         grow("step_len", (), fill=0.5)  # length of the current step, fixed at lift-off
         grow("leg_r", ())
         grow("stopped", (), bool, False)
+        grow("pending", ())  # how long the other motion state has been holding (s)
         self.cap = cap
 
     def _add(self, pos, heading, v_pref, leader_pid, slot, route, exit_portal) -> int:
@@ -136,6 +145,7 @@ class Crowd:
         self.step_len[i] = _step_length(v_pref)
         self.leg_r[i] = self.rng.uniform(0.06, 0.08)
         self.stopped[i] = False
+        self.pending[i] = 0.0
         self.routes.append(list(route))
         self.exit_portal.append(exit_portal)
         self.goal[i] = route[0][:2] if route else pos
@@ -144,7 +154,7 @@ class Crowd:
     def _remove(self, keep: np.ndarray) -> None:
         idx = np.flatnonzero(keep)
         for name in ("pid", "pos", "vel", "heading", "v_pref", "goal", "dwell_until", "goal_since", "leader", "slot",
-                     "feet", "swing_from", "stance", "step_dist", "step_len", "leg_r", "stopped"):
+                     "feet", "swing_from", "stance", "step_dist", "step_len", "leg_r", "stopped", "pending"):
             arr = getattr(self, name)
             arr[: len(idx)] = arr[idx]
         self.routes = [self.routes[i] for i in idx]
@@ -189,19 +199,36 @@ class Crowd:
         start = np.array(pa.spawn, dtype=np.float64)
         d = np.array(route[0][:2]) - start
         heading = math.atan2(d[1], d[0]) if np.hypot(*d) > 1e-6 else 0.0
-        lat = np.array([-math.sin(heading), math.cos(heading)])
         slots = {1: [0.0], 2: [0.35, -0.35], 3: [0.0, 0.7, -0.7]}[size]
         leader_pid = -1
         for k, off in enumerate(slots):
-            pos = start + lat * off + rng.normal(0.0, 0.05, 2)
             if k == 0:
+                pos = start + rng.normal(0.0, 0.03, 2)
                 i = self._add(pos, heading, v, -1, 0.0, route, pb.name)
                 leader_pid = int(self.pid[i])
+                events.append(TruthEvent(t, leader_pid, "enter", float(pos[0]), float(pos[1]), heading, pa.name))
+                events.append(TruthEvent(t, leader_pid, "walk", float(pos[0]), float(pos[1]), heading))
             else:
-                # Followers are stored with their offset relative to the leader.
-                i = self._add(pos, heading, v, leader_pid, off - slots[0], [], pb.name)
-            events.append(TruthEvent(t, int(self.pid[i]), "enter", float(pos[0]), float(pos[1]), heading, pa.name))
-            events.append(TruthEvent(t, int(self.pid[i]), "walk", float(pos[0]), float(pos[1]), heading))
+                # Members come through the portal one behind the other (a door is narrow) and
+                # fan out to their places beside the leader (offset stored relative to it).
+                self.queue.append((t + 0.5 * k / v, start, heading, v, leader_pid, off - slots[0], pb.name, pa.name))
+
+    def _spawn_queued(self, t: float, events: list[TruthEvent]) -> None:
+        due = [q for q in self.queue if q[0] <= t + 1e-9]
+        if not due:
+            return
+        self.queue = [q for q in self.queue if q[0] > t + 1e-9]
+        alive = set(int(p) for p in self.pid[: self.n])
+        for _, start, heading, v, leader_pid, off, exit_name, portal in due:
+            pos = np.asarray(start) + self.rng.normal(0.0, 0.03, 2)
+            i = self._add(pos, heading, v, leader_pid if leader_pid in alive else -1, off, [], exit_name)
+            if leader_pid not in alive:
+                p = next(p for p in self.sc.portals if p.name == exit_name)
+                self.routes[i] = [(*p.mouth, 0.0), (*p.spawn, 0.0)]
+                self.goal[i] = p.mouth
+            pid = int(self.pid[i])
+            events.append(TruthEvent(t, pid, "enter", float(pos[0]), float(pos[1]), heading, portal))
+            events.append(TruthEvent(t, pid, "walk", float(pos[0]), float(pos[1]), heading))
 
     # ----------------------------------------------------------------- dynamics
     def advance(self, t: float) -> list[TruthEvent]:
@@ -216,6 +243,7 @@ class Crowd:
                 while self.next_arrival <= self.t + 1e-9:
                     self._spawn_group(self.t, events)
                     self.next_arrival += self.rng.exponential(1.0 / self.rate)
+                self._spawn_queued(self.t, events)
                 self._step(_DYN_DT, self.t, events)
                 self.next_dyn += _DYN_DT
             if self.t >= t - 1e-12:
@@ -349,13 +377,28 @@ class Crowd:
         vmax = np.maximum(self.v_pref[:n] * 1.4, 0.5)
         vel *= np.minimum(1.0, vmax / np.maximum(sp, 1e-9))[:, None]
         vel[dwelling & (np.hypot(v_des[:, 0], v_des[:, 1]) == 0)] *= math.exp(-dt / 0.15)
+        if len(self.obstacles):
+            # Hard constraint: nobody gets closer than _CLEAR to a wall within the next step,
+            # however hard the crowd pushes (the approach component is removed: they slide).
+            approach = -np.sum(vel[:, None, :] * nrm, axis=2)
+            allowed = np.maximum(0.0, (dw - _CLEAR) / dt)
+            excess = np.where(dw < 1.0, np.maximum(0.0, approach - allowed), 0.0)
+            vel = vel + np.sum(excess[..., None] * nrm, axis=1)
         self.vel[:n] = vel
         sp = np.hypot(vel[:, 0], vel[:, 1])
 
         # Truth motion state with hysteresis.
         st = self.stopped[:n]
-        to_stop = ~st & (sp < _STOP_BELOW)
-        to_walk = st & (sp > _WALK_ABOVE)
+        # Hysteresis in speed plus a short persistence, so a jostled person does not flicker.
+        want = np.where(st, sp <= _WALK_ABOVE, sp < _STOP_BELOW)
+        self.pending[:n] = np.where(want != st, self.pending[:n] + dt, 0.0)
+        # Setting off counts at once (standing people do not jostle past 0.35 m/s); a clear
+        # halt too.
+        clear = np.where(st, sp > _WALK_ABOVE, sp < _STOP_BELOW / 2)
+        change = (self.pending[:n] >= _PERSIST - 1e-9) | clear
+        to_stop = change & ~st
+        to_walk = change & st
+        self.pending[:n][change] = 0.0
         for i in np.flatnonzero(to_stop | to_walk):
             self.stopped[i] = bool(to_stop[i])
             events.append(TruthEvent(t, int(pid[i]), "stop" if to_stop[i] else "walk",

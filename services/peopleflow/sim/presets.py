@@ -98,7 +98,11 @@ def hall() -> Scenario:
         segs += box_segments(x0, 0.0, x0 + 0.4, 0.3).tolist()
         segs += box_segments(x0, 5.7, x0 + 0.4, 6.0).tolist()
     world = World(segments=np.array(segs), circles=[(12.5, 2.4), (18.6, 0.45)], radii=[0.25, 0.2],
-                  walkable=[(1.0, 1.0, 18.0, 5.0)], labels=["crossroads hall"])
+                  walkable=[(1.0, 1.0, 18.0, 5.0)], labels=["crossroads hall"],
+                  floor=[_rect_poly(*r) for r in ((0.0, 0.0, 19.0, 6.0), (-6.0, 1.75, 0.0, 4.25),
+                                                  (19.0, 1.75, 25.0, 4.25), (8.5, 6.0, 10.5, 12.0),
+                                                  (8.5, -6.0, 10.5, 0.0), (2.0, -4.0, 6.0, 0.0),
+                                                  (13.0, -4.0, 17.0, 0.0), (13.5, 6.0, 16.0, 6.9))])
     portals = [
         PortalSpec("west", _rect_poly(-3.0, 1.75, 0.6, 4.25), (-2.5, 3.0), (0.8, 3.0), 1.0),
         PortalSpec("east", _rect_poly(18.4, 1.75, 22.0, 4.25), (21.5, 3.0), (18.2, 3.0), 1.0),
@@ -125,7 +129,8 @@ def corridor() -> Scenario:
     segs += _vline(5.0, (-0.5, 0.0)) + _vline(6.0, (-0.5, 0.0)) + _hline(-0.5, (5.0, 6.0))  # niche
     segs += box_segments(8.0, 2.5, 8.8, 3.0).tolist()  # a cupboard
     world = World(segments=np.array(segs), circles=[(3.0, 2.7)], radii=[0.15],
-                  walkable=[(1.0, 0.8, 11.0, 2.2)], labels=["corridor"])
+                  walkable=[(1.0, 0.8, 11.0, 2.2)], labels=["corridor"],
+                  floor=[_rect_poly(-3.0, 0.0, 15.0, 3.0), _rect_poly(5.0, -0.5, 6.0, 0.0)])
     portals = [
         PortalSpec("west", _rect_poly(-3.0, 0.0, 0.5, 3.0), (-2.0, 1.5), (0.7, 1.5)),
         PortalSpec("east", _rect_poly(11.5, 0.0, 15.0, 3.0), (14.0, 1.5), (11.3, 1.5)),

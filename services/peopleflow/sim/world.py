@@ -7,6 +7,8 @@
 - `walkable`: list of axis-aligned rectangles `(x0, y0, x1, y1)` where via points and stop
   spots of simulated people may be drawn (the open floor of the hall); keep sensor yaws of the
   reference at multiples of 90 degrees so they stay rectangles in the site frame;
+- `floor`: polygons `[(x, y), ...]` where people can be at all (hall, hallways, rooms); used
+  to check that nobody walks through a wall (empty = not described);
 - `labels`: free-form names of the parts (for plots and docs), index-aligned with nothing.
 
 `World.transformed(x, y, yaw)` returns the same world moved by a rigid transform; the
@@ -20,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .geometry import transform_points, transform_segments
+from .geometry import point_in_polygon, transform_points, transform_segments
 
 
 @dataclass
@@ -29,6 +31,7 @@ class World:
     circles: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     radii: np.ndarray = field(default_factory=lambda: np.zeros(0))
     walkable: list[tuple[float, float, float, float]] = field(default_factory=list)
+    floor: list[list[tuple[float, float]]] = field(default_factory=list)
     labels: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -50,8 +53,18 @@ class World:
             circles=transform_points(self.circles, x, y, yaw) if len(self.circles) else self.circles.copy(),
             radii=self.radii.copy(),
             walkable=walk,
+            floor=[[tuple(map(float, q)) for q in transform_points(poly, x, y, yaw)] for poly in self.floor],
             labels=list(self.labels),
         )
+
+    def on_floor(self, px, py) -> np.ndarray:
+        """Whether points lie on the floor (inside any floor polygon)."""
+        px = np.atleast_1d(np.asarray(px, dtype=np.float64))
+        py = np.atleast_1d(np.asarray(py, dtype=np.float64))
+        inside = np.zeros(px.shape, dtype=bool)
+        for poly in self.floor:
+            inside |= point_in_polygon(px, py, poly)
+        return inside
 
     def obstacle_segments(self) -> np.ndarray:
         """Segments plus each pillar approximated by a square, for people's avoidance forces."""
