@@ -1,0 +1,137 @@
+"""The live driver as a service of the graph: `peopleflow service <id>` against a fake sensor,
+status counters, polite stop, and recovery when the sensor process dies and comes back."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from busutil import REPO, free_port, isolated_env, unique_site_name
+from driverutil import assert_stream_sane, driver_running, site_for
+from peopleflow.bus import Bus
+from peopleflow.config import load_site
+from peopleflow.drivers.common import DriverOptions
+from peopleflow.fake_sensors.sick import FakeSick
+from peopleflow.services.driver import make_client
+
+
+def test_options_from_the_site_file():
+    o = DriverOptions.from_params({"stall_timeout_s": 2, "cluster": 9, "laser": {"intensities": True, "cluster": 2},
+                                   "other": {"cluster": 5}}, "laser")
+    assert o.stall_timeout_s == 2.0 and o.intensities is True and o.cluster == 2
+
+
+def test_no_live_driver_for_a_generic_model(tmp_path):
+    site = site_for("tcp://127.0.0.1:1", "laserscan")
+    with pytest.raises(ValueError, match="no live driver"):
+        make_client(site.sensors[0], DriverOptions(), print, None)
+
+
+async def test_service_command_publishes_status_and_stops_politely(tmp_path, monkeypatch):
+    fake = FakeSick(protocol="cola-a", rate=50.0, beams=541)
+    async with fake:
+        site_file = tmp_path / "site.toml"
+        site_file.write_text(
+            f'[site]\nname = "{unique_site_name("svc")}"\n\n[[sensor]]\nid = "front"\nmodel = "sick_lms1xx"\n'
+            f'source = "tcp://127.0.0.1:{fake.port}"\nprotocol = "cola-a"\n', encoding="utf-8")
+        site = load_site(site_file)
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        env = isolated_env(endpoint)
+        monkeypatch.setenv("PEOPLEFLOW_BUS", endpoint)
+        async with Bus(site, "test", listen=True) as bus:
+            scans_sub = bus.subscribe(bus.keys.scan("front"))
+            status_sub = bus.subscribe(bus.keys.status("front"))
+            proc = subprocess.Popen([sys.executable, "-m", "peopleflow.cli", "service", "front", "--site", str(site_file)],
+                                    env=env, cwd=REPO, stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            scans, status = [], []
+
+            async def collect(sub, out):
+                async for _, m in sub.messages():
+                    out.append(m)
+
+            tasks = [asyncio.ensure_future(collect(scans_sub, scans)), asyncio.ensure_future(collect(status_sub, status))]
+            try:
+                deadline = time.monotonic() + 30
+                while time.monotonic() < deadline and not (
+                        len(scans) >= 60 and any("jitter_ms" in s.get("counters", {}) for s in status)):
+                    assert proc.poll() is None, proc.stderr.read()
+                    await asyncio.sleep(0.05)
+                proc.send_signal(signal.SIGTERM)
+                rc = await asyncio.to_thread(proc.wait, 15)
+                await asyncio.sleep(0.3)
+            finally:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+                for t in tasks:
+                    t.cancel()
+    assert rc == 0, proc.stderr.read()
+    assert len(scans) >= 60
+    assert_stream_sane(scans)
+    assert scans[0]["source"] == "front" and np.frombuffer(scans[0]["ranges"], "<f4").size == 541
+    running = [s for s in status if s["state"] == "running" and "jitter_ms" in s["counters"]]
+    assert running, status[-3:]
+    c = running[-1]["counters"]
+    assert c["connected"] is True and c["scans"] > 0 and c["damaged"] == 0
+    assert abs(c["drift_ppm"]) < 1000 and c["jitter_ms"] >= 0 and isinstance(c["offset_ms"], float)
+    assert status[-1]["state"] in ("done", "stopped")
+    # Polite stop: unsubscribed and stopped measuring before closing.
+    cmds = list(fake.stats.commands)
+    assert cmds.count("sEN LMDscandata") == 2 and cmds[-1] == "sMN LMCstopmeas"
+
+
+def start_fake_process(port: int, *faults: str) -> subprocess.Popen:
+    args = [sys.executable, str(REPO / "tools" / "fake_sensor.py"), "sick", "--port", str(port),
+            "--protocol", "cola-b", "--rate", "50"]
+    for f in faults:
+        args += ["--fault", f]
+    return subprocess.Popen(args, cwd=REPO, env=dict(os.environ, PYTHONUNBUFFERED="1"), stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, text=True)
+
+
+async def test_sensor_killed_mid_scan_and_restarted_nothing_else_lost():
+    port = free_port()
+    fake = start_fake_process(port, "garbage@1.0", "kill@2.0")
+    fake2 = None
+    try:
+        assert "listening" in await asyncio.to_thread(fake.stdout.readline)
+        site = site_for(f"tcp://127.0.0.1:{port}", "sick_lms1xx", "cola-b",
+                        {"backoff_min_s": 0.1, "backoff_max_s": 0.4})
+        async with driver_running(site) as run:
+            rc = await asyncio.to_thread(fake.wait, 20)
+            assert rc == 3  # the fake died half-way through a telegram
+            before = len(run.scans)
+            await asyncio.sleep(0.5)  # the sensor is gone for a while
+            assert len(run.scans) == before
+            fake2 = start_fake_process(port)
+            await run.wait_for(lambda: len(run.scans) >= before + 40, 20, "scans after the restart")
+            fake2.send_signal(signal.SIGTERM)
+            fake2.wait(10)
+            await asyncio.sleep(0.2)
+        c = run.counters
+    finally:
+        for p in (fake, fake2):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    assert before >= 40
+    assert_stream_sane(run.scans)
+    dev = np.array([m["device_stamp_ns"] for m in run.scans], dtype=np.int64)
+    steps = np.diff(dev)
+    # One restart of the device clock; elsewhere one scan every 20 ms: nothing lost,
+    # not during the garbage either.
+    restarts = np.nonzero(steps < 0)[0]
+    assert restarts.size == 1 and restarts[0] == before - 1
+    ok = np.delete(steps, restarts)
+    assert np.all((ok > 15_000_000) & (ok < 25_000_000)), ok[(ok <= 15_000_000) | (ok >= 25_000_000)]
+    # The recording shows the gap: host stamps jump over the time the sensor was away.
+    gap = run.scans[before]["stamp_ns"] - run.scans[before - 1]["stamp_ns"]
+    assert gap > 500_000_000
+    assert c["damaged"] >= 1 and c["garbage_bytes"] > 0 and c["reconnects"] >= 1 and c["device_epochs"] == 2
