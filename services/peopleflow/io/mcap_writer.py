@@ -38,7 +38,9 @@ import sys
 import time
 import zlib
 from array import array
+from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -101,7 +103,17 @@ def bus_channel(topic: str, kind: str | None) -> ChannelSpec:
 
 
 class McapFile:
-    """One MCAP file being written: chunked, zstd, fully indexed and summarised on close()."""
+    """One MCAP file being written: chunked, zstd, fully indexed and summarised on close().
+
+    With `threaded=True` a full chunk is compressed and written by one worker
+    thread (zstd, crc32 and the file write release the GIL, so this uses the
+    second core) while messages go on filling the next chunk. Every record
+    write goes through that one worker, in order; at most MAX_PENDING chunks
+    wait for it (then add_message blocks: back-pressure, flat memory).
+    `flush()` and `close()` wait until everything is written.
+    """
+
+    MAX_PENDING = 4
 
     def __init__(
         self,
@@ -109,21 +121,31 @@ class McapFile:
         chunk_size: int = 1 << 20,
         compression_level: int = 3,
         library: str = LIBRARY,
+        threaded: bool = False,
+        ratio_hint: float = 1.0,
     ):
         self.path = Path(path)
+        self._ratio_hint = ratio_hint  # compression ratio assumed until this file has written a chunk
         self._fh = open(self.path, "wb", buffering=0)  # every write goes straight to the OS
-        self._pos = 0
+        self._pos = 0  # bytes written (worker side)
+        # Chunks handed to the worker and not yet written count with their raw size (one writer
+        # thread per counter, so no lock is needed).
+        self._raw_submitted = 0  # main thread
+        self._raw_done = 0  # worker
+        self._comp_done = 0  # worker: compressed bytes of those chunks
         self._chunk_size = chunk_size
         self._zstd = zstandard.ZstdCompressor(level=compression_level)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-writer") if threaded else None
+        self._jobs: deque[Future] = deque()
         self._chunk = bytearray()
         self._chunk_start = 0
         self._chunk_end = 0
         self._index: dict[int, array] = {}  # channel id -> interleaved (log_time, offset)
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
-        self._chunk_indexes: list[ChunkIndex] = []
-        self._attachment_indexes: list[AttachmentIndex] = []
-        self._metadata_indexes: list[MetadataIndex] = []
+        self._chunk_indexes: list[ChunkIndex] = []  # worker side
+        self._attachment_indexes: list[AttachmentIndex] = []  # worker side
+        self._metadata_indexes: list[MetadataIndex] = []  # worker side
         self._counts: dict[int, int] = {}
         self.message_count = 0
         self.start_time: int | None = None
@@ -131,7 +153,8 @@ class McapFile:
         self.closed = False
         rb = RecordBuilder()
         Header(profile=PROFILE, library=library).write(rb)
-        self._write(MCAP0_MAGIC + rb.end())
+        head = MCAP0_MAGIC + rb.end()
+        self._submit(self._write, head)
 
     # --- low level ---
 
@@ -144,10 +167,32 @@ class McapFile:
             view = view[n:]
         self._pos += len(data)
 
+    def _submit(self, fn: Callable[..., None], *args: object) -> None:
+        if self._pool is None:
+            fn(*args)
+            return
+        jobs = self._jobs
+        while jobs and jobs[0].done():
+            jobs.popleft().result()  # re-raises a worker error (disk full) here
+        jobs.append(self._pool.submit(fn, *args))
+        while len(jobs) > self.MAX_PENDING:
+            jobs.popleft().result()
+
+    def _wait(self) -> None:
+        while self._jobs:
+            self._jobs.popleft().result()
+
     @property
     def size(self) -> int:
-        """Bytes in the file plus the (uncompressed) chunk still in memory."""
-        return self._pos + len(self._chunk)
+        """About the file's size: bytes written, plus chunks queued or in memory at the compression ratio so far."""
+        raw_done = self._raw_done
+        return self._pos + int((self._raw_submitted - raw_done + len(self._chunk)) * self.ratio)
+
+    @property
+    def ratio(self) -> float:
+        """Compressed / raw size of the chunks written so far (the hint before the first)."""
+        raw, comp = self._raw_done, self._comp_done
+        return comp / raw if raw else self._ratio_hint
 
     # --- records ---
 
@@ -157,7 +202,8 @@ class McapFile:
         self._schemas.append(sch)
         rb = RecordBuilder()
         sch.write(rb)
-        self._write(rb.end())
+        rec = rb.end()
+        self._submit(self._write, rec)
         return sid
 
     def add_channel(self, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str] | None = None) -> int:
@@ -168,7 +214,8 @@ class McapFile:
         self._channels.append(ch)
         rb = RecordBuilder()
         ch.write(rb)
-        self._write(rb.end())
+        rec = rb.end()
+        self._submit(self._write, rec)
         return cid
 
     def add_message(self, channel_id: int, log_time: int, publish_time: int, data: bytes, sequence: int = 0) -> None:
@@ -202,30 +249,41 @@ class McapFile:
         rb = RecordBuilder()
         att.write(rb)
         rec = rb.end()
-        self._attachment_indexes.append(AttachmentIndex(
-            offset=self._pos, length=len(rec), create_time=create_time, log_time=log_time,
-            data_size=len(data), name=name, media_type=media_type,
-        ))
-        self._write(rec)
+
+        def job() -> None:
+            self._attachment_indexes.append(AttachmentIndex(
+                offset=self._pos, length=len(rec), create_time=create_time, log_time=log_time,
+                data_size=len(data), name=name, media_type=media_type,
+            ))
+            self._write(rec)
+
+        self._submit(job)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self.close_chunk()
         rb = RecordBuilder()
         Metadata(name=name, metadata=dict(data)).write(rb)
         rec = rb.end()
-        self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(rec), name=name))
-        self._write(rec)
+
+        def job() -> None:
+            self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(rec), name=name))
+            self._write(rec)
+
+        self._submit(job)
 
     def close_chunk(self) -> None:
-        """Compress the chunk in memory and write it with its message indexes (one OS write)."""
+        """Hand the chunk in memory over to be compressed and written with its message indexes."""
         if not self._chunk:
             return
-        raw = bytes(self._chunk)
-        self._chunk = bytearray()
+        raw, index = self._chunk, self._index
+        self._chunk, self._index = bytearray(), {}
+        self._raw_submitted += len(raw)
+        self._submit(self._write_chunk, raw, index, self._chunk_start, self._chunk_end)
+
+    def _write_chunk(self, raw: bytearray, index: dict[int, array], start: int, end: int) -> None:
         comp = self._zstd.compress(raw)
         chunk = Chunk(
-            compression="zstd", data=comp,
-            message_start_time=self._chunk_start, message_end_time=self._chunk_end,
+            compression="zstd", data=comp, message_start_time=start, message_end_time=end,
             uncompressed_crc=zlib.crc32(raw), uncompressed_size=len(raw),
         )
         rb = RecordBuilder()
@@ -235,7 +293,7 @@ class McapFile:
         out = [chunk_rec]
         offsets: dict[int, int] = {}
         pos = chunk_offset + len(chunk_rec)
-        for cid, idx in self._index.items():
+        for cid, idx in index.items():
             if not _LITTLE:
                 idx.byteswap()
             body = idx.tobytes()
@@ -243,18 +301,20 @@ class McapFile:
             offsets[cid] = pos
             pos += len(rec)
             out.append(rec)
-        self._index = {}
         self._chunk_indexes.append(ChunkIndex(
-            message_start_time=self._chunk_start, message_end_time=self._chunk_end,
+            message_start_time=start, message_end_time=end,
             chunk_start_offset=chunk_offset, chunk_length=len(chunk_rec),
             message_index_offsets=offsets, message_index_length=pos - chunk_offset - len(chunk_rec),
             compression="zstd", compressed_size=len(comp), uncompressed_size=len(raw),
         ))
         self._write(b"".join(out))
+        self._comp_done += len(comp)
+        self._raw_done += len(raw)
 
     def flush(self, fsync: bool = False) -> None:
-        """Close the current chunk so that what was written survives a kill of this process."""
+        """Close the current chunk and wait until it is written: it then survives a kill of this process."""
         self.close_chunk()
+        self._wait()
         if fsync:
             os.fsync(self._fh.fileno())
 
@@ -263,6 +323,9 @@ class McapFile:
         if self.closed:
             return
         self.close_chunk()
+        self._wait()
+        if self._pool is not None:
+            self._pool.shutdown()
         rb = RecordBuilder()
         DataEnd(data_section_crc=0).write(rb)
         self._write(rb.end())
@@ -308,9 +371,14 @@ class McapFile:
         self.closed = True
 
     def abandon(self) -> None:
-        """Close the OS file without a summary (tests simulate a crash with it)."""
-        self._fh.close()
-        self.closed = True
+        """Close the OS file without a summary, as a crash would (tests); queued writes are finished first."""
+        try:
+            self._wait()
+        finally:
+            if self._pool is not None:
+                self._pool.shutdown()
+            self._fh.close()
+            self.closed = True
 
 
 # --- file names of a capture set ---
@@ -384,6 +452,7 @@ class CaptureWriter:
         attachments: list[tuple[str, str, bytes]] | None = None,
         on_new_file: Callable[[CaptureWriter], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        threaded: bool = True,
     ):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -399,6 +468,7 @@ class CaptureWriter:
         self.attachments = list(attachments or [])
         self.on_new_file = on_new_file
         self._clock = clock
+        self.threaded = threaded
         self.stats = WriterStats()
         self._specs: dict[str, ChannelSpec] = {}
         self._ids: dict[str, int] = {}  # topic -> channel id in the current file
@@ -429,7 +499,8 @@ class CaptureWriter:
     def _open(self) -> None:
         path = self.folder / capture_name(self.base, self._next_index)
         self._next_index += 1
-        self._file = McapFile(path, self.chunk_size, self.compression_level)
+        hint = self._file.ratio if self._file is not None else 1.0
+        self._file = McapFile(path, self.chunk_size, self.compression_level, threaded=self.threaded, ratio_hint=hint)
         self._ids = {}
         self._schema_ids = {}
         self._file_first_log = None
