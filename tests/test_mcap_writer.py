@@ -103,7 +103,8 @@ def test_rotation_by_size_gives_closed_indexed_files_and_loses_nothing(tmp_path)
             s = make_reader(fh).get_summary()
             assert {ch.topic for ch in s.channels.values()} <= {key, key2}
             assert all(s.schemas[ch.schema_id].name in ("scan", "tracks") for ch in s.channels.values())
-    assert all(f.stat().st_size > 0.35e6 for f in files[:-1])  # the compressed size counts, not the raw
+    # the compressed size counts, not the raw (the first file has no compression ratio to go by yet)
+    assert all(f.stat().st_size > 0.35e6 for f in files[1:-1])
     assert [(m.topic, m.data) for m in iter_raw(tmp_path)] == written
     assert capture_files(tmp_path) == files
 
