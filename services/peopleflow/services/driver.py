@@ -122,12 +122,20 @@ async def main(ctx: ServiceContext, sensor: Sensor) -> int:
         update_counters()
 
     def on_event(kind: str, text: str) -> None:
+        # The status message says what the driver is doing now; base publishes it every second.
         if kind in ("error", "damaged"):
             ctx.report(f"{sensor.id}: {text}")
+            ctx.message = text
         elif kind == "connected":
             ctx.report(f"{sensor.id}: connected to {text}")
+            ctx.message = f"connected to {text}"
+        elif kind == "streaming":
+            ctx.message = f"streaming from {text}"
         elif kind == "status":
             ctx.report(f"{sensor.id}: device status: {text}")
+            ctx.message = f"device status: {text}"
+        elif kind == "disconnected":
+            ctx.message = f"disconnected: {text}"
         update_counters(force=True)
 
     try:
