@@ -76,6 +76,7 @@ _MSG_HDR = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence,
 _MSG_FIXED = 2 + 4 + 8 + 8
 _IDX_HDR = struct.Struct("<BQHI")  # opcode, record length, channel, records length
 _LITTLE = sys.byteorder == "little"
+SIZE_CHECK_BYTES = 64 * 1024
 
 
 @dataclass(frozen=True)
@@ -476,6 +477,7 @@ class CaptureWriter:
         self._file: McapFile | None = None
         self._file_first_log: int | None = None
         self._last_log = 0
+        self._unchecked = 0  # input bytes since the last look at the file size
         self._last_flush = clock()
         self.files: list[Path] = []  # every file this writer created, in order (some may be deleted by retention)
 
@@ -562,8 +564,9 @@ class CaptureWriter:
         assert f is not None
         if self._file_first_log is None:
             self._file_first_log = log_time_ns
-        elif (self.rotate_bytes and f.size >= self.rotate_bytes) or (
-            self.rotate_ns and log_time_ns - self._file_first_log >= self.rotate_ns
+        elif (self.rotate_ns and log_time_ns - self._file_first_log >= self.rotate_ns) or (
+            # the size estimate is cheap but not free: look at it every SIZE_CHECK_BYTES of input
+            self.rotate_bytes and self._unchecked >= SIZE_CHECK_BYTES and self._size_due(f)
         ):
             self.rotate()
             f = self._file
@@ -577,8 +580,14 @@ class CaptureWriter:
                 self._specs[topic] = ChannelSpec(topic)
             cid = self._declare(topic)
         f.add_message(cid, log_time_ns, publish_time_ns if publish_time_ns > 0 else 0, data, sequence)
+        n = len(data)
+        self._unchecked += n
         self.stats.messages += 1
-        self.stats.bytes_in += len(data)
+        self.stats.bytes_in += n
+
+    def _size_due(self, f: McapFile) -> bool:
+        self._unchecked = 0
+        return f.size >= self.rotate_bytes
 
     def tick(self, now: float | None = None) -> bool:
         """Flush if `flush_s` has passed since the last flush; True if it flushed."""
