@@ -141,10 +141,13 @@ def test_scan_counts_and_clocks(hall_run):
     assert [s.id for s in res.sensors] == ["sick", "hokuyo"]
     for info in res.sensors:
         scans = res.scans[info.id]
-        assert abs(len(scans) - 40.0 * info.rate_hz) <= 1
+        # One scan per period, less the rare scans the logging host misses (0.05 %).
+        expected = 40.0 * info.rate_hz
+        assert expected * 0.995 - 1 <= len(scans) <= expected + 1
         dt = np.diff([s.stamp_ns for s in scans]) / 1e6
         assert np.all(dt > 0)
-        assert np.mean(dt) == pytest.approx(1000.0 / info.rate_hz, abs=0.5)
+        assert np.median(dt) == pytest.approx(1000.0 / info.rate_hz, abs=1.0)
+        assert [s.line for s in scans] == list(range(1, len(scans) + 1))
         assert len(scans[0].ranges) == info.beams
     epoch = res.scenario.start_epoch_ms
     ref_first = res.scans["sick"][0].stamp_ns / 1e6
@@ -161,6 +164,17 @@ def test_stamps_follow_true_time_on_each_clock():
     for fr in iter_simulation(sc, 3.0, seed=1):
         offset = sc.sensor(fr.sensor).time_offset_ms
         assert fr.scan.stamp_ns / 1e6 + offset == pytest.approx(fr.t_ns / 1e6, abs=2.0)
+
+
+def test_dropped_scans_leave_gaps():
+    sc = presets.get("corridor", crowd=0.0)
+    sc.sensors[0].scan_drop = 0.1
+    res = simulate(sc, 10.0, seed=2)
+    scans = res.scans["sick"]
+    dt = np.diff([s.stamp_ns for s in scans]) / 1e6
+    assert 200 < len(scans) < 245  # 250 acquisitions, ~10 % missed
+    assert np.sum(dt > 60) == pytest.approx(250 - len(scans), abs=3)
+    assert len(res.scans["hokuyo"]) in (99, 100, 101)
 
 
 def test_people_are_returns_in_front_of_the_background(hall_run):

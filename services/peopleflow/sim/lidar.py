@@ -23,7 +23,11 @@ Imperfections (each can be switched off with 0): Gaussian range noise `noise_m`;
 per-beam dropouts `dropout`; grazing-incidence dropouts `grazing_dropout` (beams hitting a
 wall at less than ~8 deg from its surface); mixed pixels `mixed_pixel` (at a depth jump the
 far-side beam returns a range in between, the classic ghost point behind an edge); no
-return beyond `range_max` or below `range_min` (NaN).
+return beyond `range_max` or below `range_min` (NaN); `scan_drop`: the logging host misses
+a whole scan now and then (a gap in the log, the scan counter of the next one jumps).
+
+Not modelled: the ~30 ms sweep time of a scan (all beams see the same instant), intensities,
+multiple echoes.
 """
 
 from __future__ import annotations
@@ -76,6 +80,7 @@ class SensorSpec:
     grazing_dropout: float = 0.5
     mixed_pixel: float = 0.1
     jitter_ms: float = 0.3
+    scan_drop: float = 0.0  # probability that a scan never reaches the log (a gap of 2 periods)
     phase_s: float | None = None  # first acquisition after start; None = drawn at random
 
     def __post_init__(self) -> None:

@@ -112,9 +112,11 @@ def hall() -> Scenario:
         PortalSpec("door_a", _rect_poly(3.5, -1.0, 4.5, 0.6), (4.0, -0.7), (4.0, 0.9), 0.3),
         PortalSpec("door_b", _rect_poly(14.5, -1.0, 15.5, 0.6), (15.0, -0.7), (15.0, 0.9), 0.3),
     ]
+    # The Hokuyo's host stamps less steadily (USB), and both hosts miss a scan now and then.
     sensors = [
-        SensorSpec("sick", "sick_lms1xx", 1.5, 0.2, math.pi / 2),
-        SensorSpec("hokuyo", "hokuyo_utm30lx", 17.5, 5.8, -math.pi / 2, time_offset_ms=HOKUYO_OFFSET_MS),
+        SensorSpec("sick", "sick_lms1xx", 1.5, 0.2, math.pi / 2, scan_drop=0.0005),
+        SensorSpec("hokuyo", "hokuyo_utm30lx", 17.5, 5.8, -math.pi / 2, time_offset_ms=HOKUYO_OFFSET_MS,
+                   jitter_ms=1.0, scan_drop=0.0005),
     ]
     stop_spots = [(3.45, 4.5), (4.55, 4.5), (9.5, 3.0), (6.0, 2.0)]
     return _rebase("hall", world, sensors, portals, stop_spots, arrivals_per_min=10.0)

@@ -17,7 +17,7 @@ reference scan's own stamp, so truth rows join tracker output row by row.
 `portals` [PortalSpec], `world` (the static map), `scenario`, `duration_s`, `seed`.
 `SensorInfo(id, model, x, y, yaw, time_offset_ms, rate_hz, drift_ppm, beams, angle_min,
 angle_increment, range_max)`: true pose in the site frame; t_ref = t_sensor + time_offset_ms.
-`TrackRow(t_ms, track_id, x, y, vx, vy, heading, state)` and
+`TrackRow(t_ms, track_id, x, y, vx, vy, heading, state, t_ns, legs)` (legs: left, right (x, y)) and
 `EventRow(t_ms, track_id, event, x, y, angle, portal)` mirror tracks.csv and events.csv
 (t_ms on the reference clock, in the reference log's epoch).
 """
@@ -63,6 +63,8 @@ class TrackRow:
     vy: float
     heading: float
     state: str
+    t_ns: int = 0  # the same instant in ns (the reference scan's stamp)
+    legs: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 0.0), (0.0, 0.0))  # left, right
 
 
 @dataclass(frozen=True)
@@ -135,6 +137,8 @@ def iter_simulation(scenario: Scenario, duration_s: float, seed: int = 0) -> Ite
         phases.append(phase)
         heapq.heappush(heap, (phase, k, 0))
     epoch = scenario.start_epoch_ms
+    pending_events: list[EventRow] = []
+    written = [0] * len(lidars)  # scans yielded per sensor: the 1-based line in its log
     ref_id = scenario.sensors[0].id
     while heap:
         t, k, i = heapq.heappop(heap)
@@ -143,12 +147,18 @@ def iter_simulation(scenario: Scenario, duration_s: float, seed: int = 0) -> Ite
         lid = lidars[k]
         heapq.heappush(heap, (phases[k] + lid.spec.period_s * (i + 1), k, i + 1))
         events = [_event_row(e, epoch) for e in crowd.advance(t)]
+        if lid.spec.scan_drop > 0 and lid.rng.random() < lid.spec.scan_drop:
+            pending_events.extend(events)
+            continue
+        events = pending_events + events
+        pending_events = []
+        written[k] += 1
         centres, radii, owner = crowd.leg_circles()
         ranges, hit = lid.measure(centres, radii)
         hits = np.where(hit >= 0, owner[np.maximum(hit, 0)] if len(owner) else 0, 0)
         spec = lid.spec
         scan = Scan(stamp_ns=lid.stamp_ns(t), angle_min=spec.angle_min, angle_increment=spec.angle_increment,
-                    ranges=ranges, range_max=float(spec.range_max), range_min=float(spec.range_min), line=i + 1)
+                    ranges=ranges, range_max=float(spec.range_max), range_min=float(spec.range_min), line=written[k])
         truth = crowd.snapshot() if spec.id == ref_id else None
         yield Frame(t_ns=int(round((epoch + t * 1000.0) * 1e6)), sensor=spec.id, scan=scan, hits=hits,
                     events=events, truth=truth)
@@ -162,9 +172,11 @@ def truth_rows(frame: Frame) -> tuple[list[TrackRow], list[tuple[float, int, int
     # Exact integer milliseconds when the stamp is whole (floats lose them beyond 2**53 ns).
     t_ms = ns // 1_000_000 if ns % 1_000_000 == 0 else ns / 1e6
     tr = frame.truth
-    rows = [TrackRow(t_ms, int(p), float(x), float(y), float(vx), float(vy), float(h), "stop" if st else "walk")
-            for p, x, y, vx, vy, h, st in zip(tr["pid"], tr["x"], tr["y"], tr["vx"], tr["vy"], tr["heading"],
-                                              tr["stopped"], strict=True)]
+    lg = tr["legs"].tolist()
+    rows = [TrackRow(t_ms, int(p), float(x), float(y), float(vx), float(vy), float(h), "stop" if st else "walk",
+                     ns, (tuple(lg[j][0]), tuple(lg[j][1])))
+            for j, (p, x, y, vx, vy, h, st) in enumerate(zip(tr["pid"], tr["x"], tr["y"], tr["vx"], tr["vy"],
+                                                              tr["heading"], tr["stopped"], strict=True))]
     legs = [(t_ms, int(p), leg, float(tr["legs"][j, leg, 0]), float(tr["legs"][j, leg, 1]))
             for j, p in enumerate(tr["pid"]) for leg in (0, 1)]
     return rows, legs
