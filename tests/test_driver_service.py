@@ -107,8 +107,9 @@ async def test_sensor_killed_mid_scan_and_restarted_nothing_else_lost():
         async with driver_running(site) as run:
             rc = await asyncio.to_thread(fake.wait, 20)
             assert rc == 3  # the fake died half-way through a telegram
+            await asyncio.sleep(0.4)  # what it sent before dying reaches the bus
             before = len(run.scans)
-            await asyncio.sleep(0.5)  # the sensor is gone for a while
+            await asyncio.sleep(0.3)  # the sensor is gone for a while: nothing comes
             assert len(run.scans) == before
             fake2 = start_fake_process(port)
             await run.wait_for(lambda: len(run.scans) >= before + 40, 20, "scans after the restart")
