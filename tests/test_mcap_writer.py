@@ -179,3 +179,31 @@ def test_unknown_kind_or_key_gets_a_schemaless_msgpack_channel(tmp_path, kind):
         s = make_reader(fh).get_summary()
     (ch,) = s.channels.values()
     assert (ch.topic, ch.schema_id) == ("pf/hall/whatever", 0)
+
+
+def test_read_sensor_scans_gives_one_sensors_records_in_order(tmp_path):
+    import numpy as np
+
+    from peopleflow.io.capture import read_sensor_scans
+    from peopleflow.io.records import Odom, Scan
+
+    sick = [messages.decode(p) for p in scan_payloads("sick", 30)]
+    hok = scan_payloads("hokuyo", 30, beams=721)
+    odom = messages.make("odometry", "sick", 0, 5, sensor="sick", x=1.0, y=2.0, yaw=0.5, vx=0.25, wz=0.1)
+    with CaptureWriter(tmp_path, rotate_s=0.000001) as w:  # a file per message: the folder is read in order
+        for i, m in enumerate(sick):
+            w.write(KEYS.scan("sick"), messages.encode(m), T0 + 10 * i, 0, bus_channel(KEYS.scan("sick"), "scan"))
+            w.write(KEYS.scan("hokuyo"), hok[i], T0 + 10 * i + 1, 0, bus_channel(KEYS.scan("hokuyo"), "scan"))
+            if i == 10:
+                w.write(KEYS.odom("sick"), messages.encode(odom), T0 + 10 * i + 2, 0, bus_channel(KEYS.odom("sick"), "odometry"))
+            # a foxglove-like JSON channel whose name mentions the sensor is not a scan channel
+            w.write("foxglove/scan/sick", b"{}", T0 + 10 * i + 3)
+    recs = list(read_sensor_scans(tmp_path, "sick"))
+    scans = [r for r in recs if isinstance(r, Scan)]
+    assert [s.stamp_ns for s in scans] == [m["stamp_ns"] for m in sick]
+    assert [s.line for s in scans] == list(range(1, 31))
+    np.testing.assert_array_equal(scans[3].ranges, messages.f32_array(sick[3]["ranges"]))
+    assert scans[0].angle_min == sick[0]["angle_min"] and scans[0].range_max == 20.0
+    (o,) = [r for r in recs if isinstance(r, Odom)]
+    assert (o.x, o.y, o.yaw, o.vx, o.wz) == (1.0, 2.0, 0.5, 0.25, 0.1)
+    assert recs.index(o) == 11  # in recording order, after the 11th scan

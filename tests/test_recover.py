@@ -183,3 +183,22 @@ async def test_sigkilled_recorder_loses_at_most_about_one_flush_interval(tmp_pat
     assert len(seqs) - 1 >= must_have, f"lost more than a flush interval: have {len(seqs)}, needed {must_have + 1}"
     assert len(seqs) <= sent
     assert [d for t, d, *_ in got if t == bus.keys.scan("sick")] == pays[: len(seqs)]  # bytes as published
+
+
+def test_cli_repairs_the_damaged_files_of_a_capture_folder(tmp_path):
+    folder = tmp_path / "cap"
+    pays = scan_payloads("sick", 400)
+    w = CaptureWriter(folder, rotate_s=1.0, chunk_size=20_000)
+    for i, p in enumerate(pays):
+        w.write(KEY, p, T0 + i * 10_000_000, 0, bus_channel(KEY, "scan"))  # 4 s: 4 files
+    w.flush()
+    w.abandon()  # the last file is left open, as after a kill
+    files = sorted(folder.glob("capture*.mcap"))
+    assert len(files) == 4 and not is_indexed(folder / "capture-0003.mcap")
+    res = subprocess.run([PEOPLEFLOW, "recover", str(folder)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.count("nothing to recover") == 3 and "saved 100 messages" in res.stdout
+    from peopleflow.io.capture import iter_raw
+
+    assert all(is_indexed(f) for f in folder.glob("capture*.mcap"))
+    assert [m.data for m in iter_raw(folder)] == pays
