@@ -8,6 +8,7 @@ import json
 import signal
 import time
 
+import pytest
 from mcap.reader import make_reader
 
 from busutil import free_port, isolated_env, unique_site_name
@@ -168,3 +169,53 @@ async def test_acks_cover_every_scan_and_a_sigterm_closes_the_capture(tmp_path, 
     assert is_indexed(out / "capture.mcap")
     seqs = [m["seq"] for _t, m, _l in read_capture(out, kinds=["scan"])]
     assert seqs == list(range(n))
+
+
+# --- the Foxglove mirror, without a bus ---
+
+def test_foxglove_messages_match_their_schemas_and_the_data():
+    import fastjsonschema
+    import numpy as np
+
+    from peopleflow.io import foxglove as fx
+
+    r = np.array([1.0, 2.3456, np.nan, 70.0, 0.0004, 12.0], dtype=np.float32)
+    scan = json.loads(fx.laser_scan_json("sick", 1_375_192_800_041_000_123, -2.0, 0.5, r))
+    fastjsonschema.compile(fx.LASER_SCAN_SCHEMA)(scan)
+    assert scan["ranges"] == [1.0, 2.346, 0, 0, 0, 12]  # mm; NaN and beyond 65.535 m: 0, no return
+    assert scan["timestamp"] == {"sec": 1_375_192_800, "nsec": 41_000_123}
+    assert (scan["start_angle"], scan["end_angle"], scan["frame_id"]) == (-2.0, 0.5, "sick")
+    tf = json.loads(fx.frame_transform_json("site", "hokuyo", 12.31, 4.02, np.pi / 2))
+    fastjsonschema.compile(fx.FRAME_TRANSFORM_SCHEMA)(tf)
+    assert tf["rotation"]["z"] == pytest.approx(np.sqrt(0.5)) and tf["rotation"]["w"] == pytest.approx(np.sqrt(0.5))
+    scene = json.loads(fx.scene_update_json(
+        [{"id": 4, "x": 1.5, "y": -2.0, "heading": 0.0, "state": "walk"},
+         {"id": 5, "x": float("nan"), "y": 0.0, "heading": 0.0, "state": "stop"}], 10**18))
+    fastjsonschema.compile(fx.SCENE_UPDATE_SCHEMA)(scene)
+    assert [e["id"] for e in scene["entities"]] == ["track-4"]  # a track without a position is not drawn
+    assert scene["entities"][0]["cylinders"][0]["pose"]["position"]["x"] == 1.5
+    assert scene["entities"][0]["texts"][0]["text"] == "4"
+    assert scene["deletions"][0]["type"] == 1  # each update replaces the whole scene
+
+
+def test_foxglove_scan_mirror_is_limited_by_message_stamp():
+    import numpy as np
+
+    from peopleflow.io.foxglove import FoxgloveMirror
+
+    class Sink:
+        def __init__(self):
+            self.topics = []
+
+        def write(self, topic, data, log_time, publish_time=0, spec=None):
+            self.topics.append(topic)
+
+    sink = Sink()
+    fm = FoxgloveMirror(None, {"sick": (0.0, 0.0, 0.0)}, scan_hz=10.0)
+    fm.attach(sink)
+    ranges = messages.f32_bytes(np.ones(10))
+    for i in range(50):  # 1 s of 50 Hz scans
+        fm.on_scan({"sensor": "sick", "stamp_ns": i * 20_000_000, "angle_min": 0.0, "angle_increment": 0.1,
+                    "ranges": ranges}, 1)
+    assert sink.topics.count("foxglove/scan/sick") == 10
+    assert sink.topics.count("foxglove/tf") == 1  # written once when attached

@@ -16,7 +16,8 @@ written again at the start of every rotated file. A scan's timestamp is its
 stamp_ns plus the sensor's clock offset when a calibration gave one (so
 sensors line up on the reference clock).
 
-JSON has no NaN: a beam without a return is `null` in ranges.
+JSON has no NaN and the schema wants numbers: a beam without a return is 0 in
+ranges (the SICK's own convention; Foxglove draws it at the sensor's origin).
 
 Cost: the ranges are written through a lookup table of millimetre texts
 (numpy gather, fixed-width entries padded with JSON whitespace) in ~5 us a
@@ -145,19 +146,19 @@ def _range_table() -> np.ndarray:
             whole, frac = divmod(mm, 1000)
             t = f"{whole}.{frac:03d}".rstrip("0").rstrip(".") if frac else str(whole)
             texts.append((t + ",").ljust(_ENTRY).encode())
-        texts.append(b"null,".ljust(_ENTRY))
+        texts.append(b"0,".ljust(_ENTRY))  # no return
         _table = np.frombuffer(b"".join(texts), dtype=np.uint64).copy()
     return _table
 
 
 def ranges_json(ranges: np.ndarray) -> bytes:
-    """`[r0,r1,...]` in metres to the millimetre, null for NaN / beyond 65.535 m (JSON whitespace pads)."""
+    """`[r0,r1,...]` in metres to the millimetre, 0 for NaN / beyond 65.535 m (JSON whitespace pads)."""
     table = _range_table()
     r = np.asarray(ranges, dtype=np.float32)
     if r.size == 0:
         return b"[]"
     q = np.rint(r * np.float32(1000.0))
-    # fmin/fmax ignore NaN, so NaN and anything too far map to the null entry, negatives to 0.
+    # fmin/fmax ignore NaN, so NaN and anything too far map to the no-return entry, negatives to 0.
     np.fmin(q, np.float32(_MAX_MM + 1), out=q)
     np.fmax(q, np.float32(0.0), out=q)
     body = table[q.astype(np.intp)].tobytes().rstrip(b" ")
@@ -212,6 +213,8 @@ def scene_update_json(tracks: list[dict[str, Any]], stamp_ns: int, frame_id: str
         ents.append(
             '{"timestamp":%s,"frame_id":%s,"id":"track-%d","lifetime":{"sec":0,"nsec":0},"frame_locked":false,'  # noqa: UP031 (JSON braces read better with %)
             '"metadata":[{"key":"state","value":%s}],'
+            # every primitive list present, even empty: viewers need not guess defaults
+            '"arrows":[],"cubes":[],"spheres":[],"lines":[],"triangles":[],"models":[],'
             '"cylinders":[{"pose":{"position":{"x":%.4f,"y":%.4f,"z":0.85},"orientation":{"x":0,"y":0,"z":%.6f,"w":%.6f}},'
             '"size":{"x":0.45,"y":0.45,"z":1.7},"bottom_scale":1,"top_scale":1,"color":{"r":%.2f,"g":%.2f,"b":%.2f,"a":%.2f}}],'
             '"texts":[{"pose":{"position":{"x":%.4f,"y":%.4f,"z":1.9},"orientation":{"x":0,"y":0,"z":0,"w":1}},'
