@@ -416,3 +416,19 @@ def test_windowed_leg_casting_matches_brute_force():
     assert np.allclose(d[np.isfinite(d_ref)], d_ref[np.isfinite(d_ref)])
     assert np.array_equal(np.isfinite(d), np.isfinite(d_ref))
     assert np.array_equal(idx, idx_ref)
+
+
+def test_preset_overrides():
+    sc = presets.get("hall", crowd=0.5, group_prob=0.0, time_offsets={"hokuyo": 10.0}, drift_ppm={"hokuyo": 5.0},
+                     poses={"hokuyo": (3.0, -12.0, 3.0)}, ts_form="iso")
+    base = presets.get("hall")
+    assert sc.arrivals_per_min == pytest.approx(base.arrivals_per_min * 0.5)
+    h = sc.sensor("hokuyo")
+    assert (h.time_offset_ms, h.drift_ppm, h.x, h.y, h.yaw) == (10.0, 5.0, 3.0, -12.0, 3.0)
+    assert sc.group_prob == 0.0 and sc.ts_form == "iso"
+    with pytest.raises(KeyError):
+        presets.get("hall", time_offsets={"nope": 1.0})
+    with pytest.raises(KeyError):
+        presets.get("atrium")
+    with pytest.raises(ValueError):
+        presets.get("hall", time_offsets={"sick": 5.0})

@@ -423,8 +423,7 @@ class Crowd:
     def _gait(self, dt: float, sp: np.ndarray) -> None:
         n = self.n
         h = self.heading[:n]
-        fwd = np.column_stack([np.cos(h), np.sin(h)])
-        lat = np.column_stack([-fwd[:, 1], fwd[:, 0]])
+        c, sn = np.cos(h), np.sin(h)
         # The length is fixed when the foot lifts off, so a person starting to walk takes a
         # short first step and the feet never end up more than about a step apart.
         step = self.step_len[:n]
@@ -432,9 +431,11 @@ class Crowd:
         # Walking: progress by distance; slow/standing: finish the step in ~0.4 s, feet together.
         self.step_dist[:n] += np.where(slow, step * dt / 0.4, sp * dt)
         swing = 1 - self.stance[:n]
-        side = np.where(swing == 0, 1.0, -1.0)  # leg 0 is the left leg
+        side = np.where(swing == 0, _HIP, -_HIP)  # leg 0 is the left leg
         reach = np.where(slow, 0.0, step / 2)
-        target = self.pos[:n] + fwd * reach[:, None] + lat * (side * _HIP)[:, None]
+        target = np.empty((n, 2))
+        target[:, 0] = self.pos[:n, 0] + c * reach - sn * side
+        target[:, 1] = self.pos[:n, 1] + sn * reach + c * side
         phase = self.step_dist[:n] / step
         s = _smoothstep(phase)[:, None]
         rows = np.arange(n)

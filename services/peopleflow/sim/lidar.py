@@ -126,12 +126,14 @@ class Lidar:
         # Pillars are hit roughly head-on; only walls graze.
         self.cos_incidence = np.where(d_cir < d_seg, 1.0, cos_inc)
         self.grazing = self.cos_incidence < math.sin(math.radians(8.0))
+        self._z = np.zeros((0, s.beams))
+        self._u = np.zeros((0, s.beams))
+        self._block_i = 0
 
     def measure(self, centres: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ranges (float32 metres, NaN = no return) and, per beam, the index of the leg circle
         it hit (-1 = background or nothing), for leg circles at `centres` (K, 2)."""
         s = self.spec
-        rng = self.rng
         n = s.beams
         true = self.background
         hit = np.full(n, -1, dtype=np.int64)
@@ -140,20 +142,32 @@ class Lidar:
             closer = d_leg < true
             true = np.where(closer, d_leg, true)
             hit = np.where(closer, idx, -1)
-        r = true.copy()
-        if s.mixed_pixel > 0:
-            r = self._mixed(r)
+        r = self._mixed(true) if s.mixed_pixel > 0 else true
+        z, u = self._random_rows()
         if s.noise_m > 0:
-            r = r + rng.normal(0.0, s.noise_m, n)
-        drop = np.zeros(n, dtype=bool)
-        if s.dropout > 0:
-            drop |= rng.random(n) < s.dropout
+            r = r + z * s.noise_m
+        else:
+            r = r.copy()
+        # One uniform draw per beam serves both dropout kinds (disjoint intervals of it).
+        drop = u < s.dropout
         if s.grazing_dropout > 0:
-            drop |= self.grazing & (hit < 0) & (rng.random(n) < s.grazing_dropout)
-        drop |= ~np.isfinite(r) | (r > s.range_max) | (r < s.range_min)
+            drop |= self.grazing & (hit < 0) & (u > 1.0 - s.grazing_dropout)
+        with np.errstate(invalid="ignore"):
+            drop |= ~(r >= s.range_min) | (r > s.range_max)  # NaN and inf included
         r[drop] = np.nan
         hit[drop] = -1
         return r.astype(np.float32), hit
+
+    def _random_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """Standard normal and uniform numbers for one scan, drawn in blocks of 64 scans
+        (one generator call per block instead of several per scan)."""
+        if self._block_i >= len(self._z):
+            self._z = self.rng.standard_normal((64, self.spec.beams))
+            self._u = self.rng.random((64, self.spec.beams))
+            self._block_i = 0
+        i = self._block_i
+        self._block_i += 1
+        return self._z[i], self._u[i]
 
     def _legs(self, centres: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distance to the nearest leg circle per beam (inf = none) and that circle's index.

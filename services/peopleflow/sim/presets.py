@@ -18,7 +18,8 @@ The maps are drawn in a convenient drawing frame and moved so that the reference
 Overrides (keyword arguments of `get`): any `Scenario` field (`arrivals_per_min`,
 `group_prob`, `stop_prob`, `stop_s`, `ts_form`, `log_form`, `start_epoch_ms`, ...), plus
 `crowd` (a factor on the preset's arrival rate), `time_offsets` ({sensor id: ms}),
-`drift_ppm` ({sensor id: ppm}) and `sensors` (list of sensor ids to keep, reference first).
+`drift_ppm` ({sensor id: ppm}), `poses` ({sensor id: (x, y, yaw)} in the site frame; the
+reference stays at the origin unless given) and `sensors` (list of sensor ids to keep, reference first).
 """
 
 from __future__ import annotations
@@ -163,16 +164,21 @@ def get(name: str, **overrides) -> Scenario:
     crowd = overrides.pop("crowd", None)
     offsets = overrides.pop("time_offsets", None) or {}
     drifts = overrides.pop("drift_ppm", None) or {}
+    poses = overrides.pop("poses", None) or {}
     keep = overrides.pop("sensors", None)
     if crowd is not None:
         overrides["arrivals_per_min"] = sc.arrivals_per_min * float(crowd)
     sc = dataclasses.replace(sc, **overrides)
     ids = {s.id for s in sc.sensors}
-    for sid in list(offsets) + list(drifts) + list(keep or []):
+    for sid in list(offsets) + list(drifts) + list(poses) + list(keep or []):
         if sid not in ids:
             raise KeyError(f"preset {name!r} has no sensor {sid!r} (it has {', '.join(sorted(ids))})")
-    sensors = [dataclasses.replace(s, time_offset_ms=float(offsets.get(s.id, s.time_offset_ms)),
-                                   drift_ppm=float(drifts.get(s.id, s.drift_ppm))) for s in sc.sensors]
+    sensors = []
+    for s in sc.sensors:
+        x, y, yaw = (float(v) for v in poses.get(s.id, (s.x, s.y, s.yaw)))
+        sensors.append(dataclasses.replace(s, x=x, y=y, yaw=yaw,
+                                           time_offset_ms=float(offsets.get(s.id, s.time_offset_ms)),
+                                           drift_ppm=float(drifts.get(s.id, s.drift_ppm))))
     if keep is not None:
         sensors = [s for s in sensors if s.id in keep]
     if sensors and sensors[0].time_offset_ms != 0.0:
