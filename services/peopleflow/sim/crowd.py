@@ -14,7 +14,8 @@
 - Gait: each person has two leg circles (radius 0.06-0.08 m). One leg stands still while the
   other swings from behind to `step/2` ahead of the body (smoothstep in the distance walked),
   then they swap: legs alternate and the standing leg stays put. Step length grows with speed
-  (~0.65 m at 1.3 m/s). When a person stops, the feet settle beside each other and stay.
+  (~0.65 m at 1.3 m/s). When a person stops, the feet settle beside each other; standing
+  people shift their weight now and then (one foot moves a few cm, about every 6 s).
 - Truth state: `walk`/`stop` from the body speed with hysteresis: walk as soon as the speed
   exceeds 0.35 m/s; stop once it stays below 0.2 m/s for 0.3 s (or drops below 0.1 m/s), so
   slowing or jostled people do not flicker. Heading is the walking direction, kept while
@@ -115,7 +116,8 @@ class Crowd:
         grow("step_len", (), fill=0.5)  # length of the current step, fixed at lift-off
         grow("leg_r", ())
         grow("stopped", (), bool, False)
-        grow("pending", ())  # how long the other motion state has been holding (s)
+        grow("pending", ())
+        grow("fidget", (2, 2))  # standing: where each foot rests relative to its neutral place  # how long the other motion state has been holding (s)
         self.cap = cap
 
     def _add(self, pos, heading, v_pref, leader_pid, slot, route, exit_portal) -> int:
@@ -146,6 +148,7 @@ class Crowd:
         self.leg_r[i] = self.rng.uniform(0.06, 0.08)
         self.stopped[i] = False
         self.pending[i] = 0.0
+        self.fidget[i] = 0.0
         self.routes.append(list(route))
         self.exit_portal.append(exit_portal)
         self.goal[i] = route[0][:2] if route else pos
@@ -154,7 +157,7 @@ class Crowd:
     def _remove(self, keep: np.ndarray) -> None:
         idx = np.flatnonzero(keep)
         for name in ("pid", "pos", "vel", "heading", "v_pref", "goal", "dwell_until", "goal_since", "leader", "slot",
-                     "feet", "swing_from", "stance", "step_dist", "step_len", "leg_r", "stopped", "pending"):
+                     "feet", "swing_from", "stance", "step_dist", "step_len", "leg_r", "stopped", "pending", "fidget"):
             arr = getattr(self, name)
             arr[: len(idx)] = arr[idx]
         self.routes = [self.routes[i] for i in idx]
@@ -404,6 +407,14 @@ class Crowd:
             events.append(TruthEvent(t, int(pid[i]), "stop" if to_stop[i] else "walk",
                                      float(self.pos[i, 0]), float(self.pos[i, 1]), float(self.heading[i])))
 
+        # Weight shifts of standing people: about one every 6 s, one foot, a few cm.
+        standing = np.flatnonzero(sp < 0.15)
+        if len(standing):
+            shift = standing[self.rng.random(len(standing)) < dt / 6.0]
+            for i in shift:
+                self.fidget[i, int(self.rng.integers(2))] = np.clip(self.rng.normal(0.0, 0.06, 2), -0.15, 0.15)
+        self.fidget[:n][sp > 0.3] = 0.0
+
         # Groups leave together: followers exit with their leader when they are near.
         if finished.any():
             for i in np.flatnonzero(finished):
@@ -436,6 +447,9 @@ class Crowd:
         target = np.empty((n, 2))
         target[:, 0] = self.pos[:n, 0] + c * reach - sn * side
         target[:, 1] = self.pos[:n, 1] + sn * reach + c * side
+        if slow.any():
+            # Standing people shift their weight now and then: a foot moves a few cm.
+            target[slow] += self.fidget[:n][slow, swing[slow]]
         phase = self.step_dist[:n] / step
         s = _smoothstep(phase)[:, None]
         rows = np.arange(n)
