@@ -432,3 +432,17 @@ def test_preset_overrides():
         presets.get("atrium")
     with pytest.raises(ValueError):
         presets.get("hall", time_offsets={"sick": 5.0})
+
+
+def test_occlusion_and_mixed_pixels():
+    quiet = dict(noise_m=0.0, dropout=0.0, grazing_dropout=0.0, jitter_ms=0.0)
+    lid = Lidar(SensorSpec("s", "sick_lms1xx", mixed_pixel=0.0, **quiet), _wall_world(), 0, np.random.default_rng(0))
+    # Two legs in line with the beam at 0 deg: only the nearer one is seen.
+    r, hit = lid.measure(np.array([[1.0, 0.0], [1.5, 0.0]]), np.array([0.07, 0.07]))
+    assert set(hit[hit >= 0].tolist()) == {0}
+    # Mixed pixels: with probability 1 every beam just beside a depth jump reads in between.
+    lid = Lidar(SensorSpec("s", "sick_lms1xx", mixed_pixel=1.0, **quiet), _wall_world(), 0, np.random.default_rng(0))
+    r, hit = lid.measure(np.array([[1.0, 0.0]]), np.array([0.07]))
+    leg = np.flatnonzero(hit == 0)
+    for far in (leg[0] - 1, leg[-1] + 1):
+        assert 0.93 < r[far] < 2.0 / math.cos(lid.local_angles[far]) - 0.1

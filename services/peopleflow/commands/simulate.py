@@ -54,18 +54,20 @@ def main(args: argparse.Namespace) -> int:
 
     start = time.monotonic()
     last = [0.0]
+    # A progress line that rewrites itself only makes sense on a terminal.
+    show = not args.quiet and sys.stderr.isatty()
 
     def progress(t_s: float) -> None:
         now = time.monotonic()
-        if not args.quiet and now - last[0] > 1.0:
+        if show and now - last[0] > 1.0:
             last[0] = now
             print(f"\rsimulating {scenario.name}: {t_s:7.1f} / {args.duration:g} s", end="", file=sys.stderr)
 
     site = write_scenario(scenario, args.duration, args.out, seed=args.seed, ts_form=args.ts_form,
                           log_form=args.log_form, include_poses=args.include_poses, progress=progress)
     wall = time.monotonic() - start
-    if not args.quiet:
-        print("\r", end="", file=sys.stderr)
+    if show:
+        print("\r" + " " * 60 + "\r", end="", file=sys.stderr)
     print(f"simulated {scenario.name}: {args.duration:g} s of {len(scenario.sensors)} sensor(s) in {wall:.1f} s "
           f"-> {site} (truth in {Path(args.out) / 'truth'})")
     return 0
