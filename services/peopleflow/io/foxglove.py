@@ -19,12 +19,15 @@ sensors line up on the reference clock).
 JSON has no NaN and the schema wants numbers: a beam without a return is 0 in
 ranges (the SICK's own convention; Foxglove draws it at the sensor's origin).
 
-Cost: the ranges are written through a lookup table of millimetre texts
-(numpy gather, fixed-width entries padded with JSON whitespace) in ~5 us a
-scan instead of ~35 us with orjson; the JSON is ~7.5 kB a scan. Scans are
-mirrored at most `scan_hz` per sensor by message stamp (default 10 Hz,
-`[recorder] foxglove_scan_hz`, 0 = every scan), which bounds the extra size
-and compression in a --fast replay running 50x real time.
+Cost: the ranges go through a lookup table of millimetre texts (one numpy
+gather of fixed-width entries padded with JSON whitespace: ~30 us a scan here,
+the same as orjson's numpy path, which needs no new dependency this way); the
+JSON is ~8.6 kB a scan and its zstd compression costs about twice that again,
+so one mirrored scan costs ~3x a recorded one. Scans are therefore mirrored at
+most `scan_hz` per sensor by message stamp (default 5 Hz, `[recorder]
+foxglove_scan_hz`, 0 = every scan): with 50 Hz scanners that is one scan in
+ten, and the mirror adds ~30% to the recorder's CPU instead of ~300%. Frames
+and people are mirrored in full (small).
 
 The JSON Schemas below are compact descriptions of the Foxglove message
 definitions, enough for Foxglove, which recognises the schema by name.
@@ -233,7 +236,7 @@ class FoxgloveMirror:
     """
 
     def __init__(self, writer: CaptureWriter | None = None, poses: dict[str, tuple[float, float, float]] | None = None,
-                 scan_hz: float = 10.0, root_frame: str = ROOT_FRAME, clock: Callable[[], int] | None = None):
+                 scan_hz: float = 5.0, root_frame: str = ROOT_FRAME, clock: Callable[[], int] | None = None):
         self.writer = writer
         self.root = root_frame
         self.min_interval_ns = int(1e9 / scan_hz) if scan_hz and scan_hz > 0 else 0

@@ -27,7 +27,7 @@ Options: `ctx.options.out_dir` (default: the current folder); `extra["resume"]`
 the CSVs instead of starting over). Site `[recorder]`: flush_s, rotate_mb,
 rotate_s, retention_files (config.RecorderConfig), and the raw keys
 `zstd_level` (default 1 with --fast, 3 otherwise), `chunk_mb` (1),
-`foxglove` (true), `foxglove_scan_hz` (10; 0 = every scan), `fsync` (false).
+`foxglove` (true), `foxglove_scan_hz` (5; 0 = every scan), `fsync` (false).
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ class Recorder:
         self.mirror: FoxgloveMirror | None = None
         if raw.get("foxglove", True):
             poses = {s.id: (s.pose.x, s.pose.y, s.pose.yaw) for s in site.sensors if s.pose is not None}
-            self.mirror = FoxgloveMirror(None, poses, scan_hz=float(raw.get("foxglove_scan_hz", 10.0)))
+            self.mirror = FoxgloveMirror(None, poses, scan_hz=float(raw.get("foxglove_scan_hz", 5.0)))
         attachments = []
         if site.path is not None and Path(site.path).is_file():
             attachments.append(("site.toml", "application/toml", Path(site.path).read_bytes()))
