@@ -64,12 +64,8 @@ def _table(kind: str, sep: str) -> np.ndarray:
     squeezing out the padding in numpy is ~10x faster than str.join."""
     key = (kind, sep)
     if key not in _TABLES:
-        tab = np.zeros((65536, 8), dtype=np.uint8)
-        for i in range(65536):
-            text = (str(i) if kind == "mm" else (f"{i / 1000:.3f}" if i else "0")) + sep
-            b = text.encode("ascii")
-            tab[i, : len(b)] = np.frombuffer(b, dtype=np.uint8)
-        _TABLES[key] = tab
+        texts = [(str(i) if kind == "mm" else (f"{i / 1000:.3f}" if i else "0")) + sep for i in range(65536)]
+        _TABLES[key] = np.array(texts, dtype="S8").view(np.uint8).reshape(-1, 8)  # NUL-padded
     return _TABLES[key]
 
 
