@@ -84,15 +84,27 @@ class Recorder:
         site = ctx.site
         self.mode = getattr(ctx.options, "graph", "full")
         raw = site.params("recorder")
+
+        def opt(key: str, kind: type, default: Any) -> Any:
+            # Raw [recorder] keys beyond RecorderConfig: a bad value is reported and the default used.
+            value = raw.get(key, default)
+            try:
+                if kind is bool and not isinstance(value, bool):
+                    raise ValueError(f"expected true or false, got {value!r}")
+                return kind(value)
+            except (TypeError, ValueError) as e:
+                ctx.report(f"recorder: {site.path or site.name}: [recorder] {key}: {e}; using {default!r}")
+                return default
+
         cfg = site.recorder
         fast = bool(ctx.options.fast)
         resume = bool(ctx.options.extra.get("resume", False))
         self.prefix = ctx.keys.root + "/"
         self._keys: dict[str, _Key] = {}
         self.mirror: FoxgloveMirror | None = None
-        if raw.get("foxglove", True):
+        if opt("foxglove", bool, True):
             poses = {s.id: (s.pose.x, s.pose.y, s.pose.yaw) for s in site.sensors if s.pose is not None}
-            self.mirror = FoxgloveMirror(None, poses, scan_hz=float(raw.get("foxglove_scan_hz", 5.0)))
+            self.mirror = FoxgloveMirror(None, poses, scan_hz=opt("foxglove_scan_hz", float, 5.0))
         attachments = []
         if site.path is not None and Path(site.path).is_file():
             attachments.append(("site.toml", "application/toml", Path(site.path).read_bytes()))
@@ -104,10 +116,10 @@ class Recorder:
             rotate_mb=cfg.rotate_mb,
             rotate_s=cfg.rotate_s,
             retention_files=cfg.retention_files,
-            chunk_size=int(float(raw.get("chunk_mb", 1.0)) * (1 << 20)),
-            compression_level=int(raw.get("zstd_level", 1 if fast else 3)),
+            chunk_size=max(4096, int(opt("chunk_mb", float, 1.0) * (1 << 20))),
+            compression_level=max(-7, min(22, opt("zstd_level", int, 1 if fast else 3))),
             resume=resume,
-            fsync=bool(raw.get("fsync", False)),
+            fsync=opt("fsync", bool, False),
             metadata={"site": site.name, "graph": self.mode, "fast": str(fast).lower()},
             attachments=attachments,
             on_new_file=self.mirror.on_new_file if self.mirror else None,
@@ -268,11 +280,15 @@ async def main(ctx: ServiceContext) -> int:
     finally:
         reader.cancel()
         await asyncio.gather(reader, return_exceptions=True)
-        rest = sub.drain_nowait()
-        if rest:
-            rec.handle(rest)
+        failed = reader.exception() if reader.done() and not reader.cancelled() else None
+        if failed is None:
+            rest = sub.drain_nowait()
+            if rest:
+                rec.handle(rest)
         ctx.flush_acks()
         rec.close()
+    if failed is not None:  # e.g. the disk is full: fail loudly (the supervisor restarts with back-off)
+        raise failed
     ctx.report(
         f"recorder: {rec.messages} messages ({rec.bad} bad) in {rec.writer.stats.files} file(s) in {out_dir}; "
         f"rows: tracks {rec.csv.rows.get('tracks', 0)}, events {rec.csv.rows.get('event', 0)}, "
