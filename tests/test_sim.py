@@ -316,7 +316,7 @@ def test_written_logs_parse_back(tmp_path: Path, ts_form: str, log_form: str):
     assert (cal["sensors"]["hokuyo"]["x"], cal["sensors"]["hokuyo"]["yaw"]) == (h.x, h.yaw)
     with open(tmp_path / "truth" / "tracks.csv") as fh:
         rows = list(csv.DictReader(fh))
-    assert list(rows[0]) == ["t_ms", "track_id", "x_m", "y_m", "vx_mps", "vy_mps", "heading_rad", "state"]
+    assert list(rows[0])[:8] == ["t_ms", "track_id", "x_m", "y_m", "vx_mps", "vy_mps", "heading_rad", "state"]
     assert len(rows) == len(res.truth_tracks)
     with open(tmp_path / "truth" / "events.csv") as fh:
         header = fh.readline().strip()
@@ -446,3 +446,19 @@ def test_occlusion_and_mixed_pixels():
     leg = np.flatnonzero(hit == 0)
     for far in (leg[0] - 1, leg[-1] + 1):
         assert 0.93 < r[far] < 2.0 / math.cos(lid.local_angles[far]) - 0.1
+
+
+def test_truth_beams_count_returns_on_each_person():
+    sc = presets.get("corridor", crowd=3.0)
+    last_other = np.zeros(0, dtype=np.int64)
+    checked = seen = 0
+    for fr in iter_simulation(sc, 8.0, seed=4):
+        if fr.truth is None:
+            last_other = fr.hits
+            continue
+        for pid, beams in zip(fr.truth["pid"], fr.truth["beams"], strict=True):
+            expect = int(np.sum(fr.hits == pid) + np.sum(last_other == pid))
+            assert beams == expect
+            checked += 1
+            seen += beams > 0
+    assert checked > 100 and 0 < seen < checked  # some people are out of view in the hallways

@@ -9,7 +9,7 @@ A `Frame` holds `t_ns` (true time = reference clock, ns, on the reference log's 
 `sensor` id, the `Scan` (its `stamp_ns` on THAT sensor's clock, whole ms), `hits` (per beam,
 the person id whose leg it hit, 0 = none), `events` (truth events since the previous
 frame) and, for frames of the reference sensor only, `truth` (a crowd snapshot: arrays pid,
-x, y, vx, vy, heading, stopped, legs) taken at the acquisition time and labelled with the
+x, y, vx, vy, heading, stopped, legs, beams) taken at the acquisition time and labelled with the
 reference scan's own stamp, so truth rows join tracker output row by row.
 
 `SimResult` fields: `scans` {sensor id: [Scan]}, `sensors` [SensorInfo], `truth_tracks`
@@ -17,7 +17,8 @@ reference scan's own stamp, so truth rows join tracker output row by row.
 `portals` [PortalSpec], `world` (the static map), `scenario`, `duration_s`, `seed`.
 `SensorInfo(id, model, x, y, yaw, time_offset_ms, rate_hz, drift_ppm, beams, angle_min,
 angle_increment, range_max)`: true pose in the site frame; t_ref = t_sensor + time_offset_ms.
-`TrackRow(t_ms, track_id, x, y, vx, vy, heading, state, t_ns, legs)` (legs: left, right (x, y)) and
+`TrackRow(t_ms, track_id, x, y, vx, vy, heading, state, t_ns, legs, beams)` (legs: left, right
+(x, y); beams: returns on the person's legs in the latest scan of every sensor, 0 = unseen) and
 `EventRow(t_ms, track_id, event, x, y, angle, portal)` mirror tracks.csv and events.csv
 (t_ms on the reference clock, in the reference log's epoch).
 """
@@ -65,6 +66,7 @@ class TrackRow:
     state: str
     t_ns: int = 0  # the same instant in ns (the reference scan's stamp)
     legs: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 0.0), (0.0, 0.0))  # left, right
+    beams: int = -1  # returns on this person's legs in the latest scan of every sensor (0 = unseen)
 
 
 @dataclass(frozen=True)
@@ -139,6 +141,7 @@ def iter_simulation(scenario: Scenario, duration_s: float, seed: int = 0) -> Ite
     epoch = scenario.start_epoch_ms
     pending_events: list[EventRow] = []
     written = [0] * len(lidars)  # scans yielded per sensor: the 1-based line in its log
+    latest_hits: list[dict[int, int]] = [{} for _ in lidars]  # person id -> beams, latest scan
     ref_id = scenario.sensors[0].id
     while heap:
         t, k, i = heapq.heappop(heap)
@@ -159,7 +162,14 @@ def iter_simulation(scenario: Scenario, duration_s: float, seed: int = 0) -> Ite
         spec = lid.spec
         scan = Scan(stamp_ns=lid.stamp_ns(t), angle_min=spec.angle_min, angle_increment=spec.angle_increment,
                     ranges=ranges, range_max=float(spec.range_max), range_min=float(spec.range_min), line=written[k])
-        truth = crowd.snapshot() if spec.id == ref_id else None
+        seen = hits[hits > 0]
+        ids, counts = np.unique(seen, return_counts=True)
+        latest_hits[k] = dict(zip(ids.tolist(), counts.tolist(), strict=True))
+        truth = None
+        if spec.id == ref_id:
+            truth = crowd.snapshot()
+            truth["beams"] = np.array([sum(h.get(int(p), 0) for h in latest_hits) for p in truth["pid"]],
+                                      dtype=np.int64)
         yield Frame(t_ns=int(round((epoch + t * 1000.0) * 1e6)), sensor=spec.id, scan=scan, hits=hits,
                     events=events, truth=truth)
 
@@ -174,9 +184,10 @@ def truth_rows(frame: Frame) -> tuple[list[TrackRow], list[tuple[float, int, int
     tr = frame.truth
     lg = tr["legs"].tolist()
     rows = [TrackRow(t_ms, int(p), float(x), float(y), float(vx), float(vy), float(h), "stop" if st else "walk",
-                     ns, (tuple(lg[j][0]), tuple(lg[j][1])))
-            for j, (p, x, y, vx, vy, h, st) in enumerate(zip(tr["pid"], tr["x"], tr["y"], tr["vx"], tr["vy"],
-                                                              tr["heading"], tr["stopped"], strict=True))]
+                     ns, (tuple(lg[j][0]), tuple(lg[j][1])), int(b))
+            for j, (p, x, y, vx, vy, h, st, b) in enumerate(zip(tr["pid"], tr["x"], tr["y"], tr["vx"], tr["vy"],
+                                                                 tr["heading"], tr["stopped"], tr["beams"],
+                                                                 strict=True))]
     legs = [(t_ms, int(p), leg, float(tr["legs"][j, leg, 0]), float(tr["legs"][j, leg, 1]))
             for j, p in enumerate(tr["pid"]) for leg in (0, 1)]
     return rows, legs

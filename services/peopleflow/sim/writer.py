@@ -15,7 +15,9 @@ Both return the site file's path. Layout of `out_dir`:
                               or preprocessed `TS;R1..R1081`
     logs/<id>.txt             Hokuyo text: raw `time TS R1..R721` (metres) or preprocessed
                               `TS R1..R721` (mm)
-    truth/tracks.csv          t_ms,track_id,x_m,y_m,vx_mps,vy_mps,heading_rad,state
+    truth/tracks.csv          t_ms,track_id,x_m,y_m,vx_mps,vy_mps,heading_rad,state,beams
+                              (tracks.csv's columns plus `beams`: returns on the person's
+                              legs in the latest scan of every sensor, 0 = not seen)
     truth/events.csv          t_ms,track_id,event,x_m,y_m,angle_rad,portal
     truth/calibration.json    true poses and clock offsets, calibration.json format
                               (plus drift_ppm and rate_hz per sensor)
@@ -206,7 +208,7 @@ def _write_all(out_dir: Path, name: str, sensors: list[SensorInfo], portals: lis
     events: list[EventRow] = []
     with open(out_dir / "truth" / "tracks.csv", "w", encoding="ascii", newline="\n") as ft, \
          open(out_dir / "truth" / "legs.csv", "w", encoding="ascii", newline="\n") as fl:
-        ft.write("t_ms,track_id,x_m,y_m,vx_mps,vy_mps,heading_rad,state\n")
+        ft.write("t_ms,track_id,x_m,y_m,vx_mps,vy_mps,heading_rad,state,beams\n")
         fl.write("t_ms,track_id,leg,x_m,y_m\n")
         try:
             for sid, scan, rows, legs, evs in frames:
@@ -215,7 +217,7 @@ def _write_all(out_dir: Path, name: str, sensors: list[SensorInfo], portals: lis
                 if rows:
                     t = _t(rows[0].t_ms)
                     ft.write("".join(f"{t},{r.track_id},{r.x:.4f},{r.y:.4f},{r.vx:.4f},{r.vy:.4f},"
-                                     f"{r.heading:.4f},{r.state}\n" for r in rows))
+                                     f"{r.heading:.4f},{r.state},{r.beams}\n" for r in rows))
                     fl.write("".join(f"{t},{p},{leg},{x:.4f},{y:.4f}\n" for _, p, leg, x, y in legs))
         finally:
             for lg in logs.values():
