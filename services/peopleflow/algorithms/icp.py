@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import fft as sfft
-from scipy.ndimage import distance_transform_edt
+from scipy.ndimage import distance_transform_edt, maximum_filter
 from scipy.optimize import differential_evolution
 from scipy.spatial import cKDTree
 
@@ -282,6 +282,7 @@ def global_candidates(
     top_k: int = 6,
     sigma_cells: float = 1.0,
     max_cells: int = 700,
+    per_yaw_peaks: int = 4,
 ) -> list[Candidate]:
     """Best distinct poses from an exhaustive yaw x translation correlation search."""
     ref = voxel_downsample(ref_points, cell)
@@ -303,7 +304,8 @@ def global_candidates(
     fshape = (sfft.next_fast_len(full[0], real=True), sfft.next_fast_len(full[1], real=True))
     S = sfft.rfft2(score_map, fshape)
     yaws = np.deg2rad(np.arange(-180.0, 180.0, yaw_step_deg))
-    per_yaw = []
+    per_yaw: list[Candidate] = []
+    nms = max(3, int(round(1.0 / cell)) | 1)
     for th in yaws:
         c, s = math.cos(th), math.sin(th)
         rx = c * mov[:, 0] - s * mov[:, 1]
@@ -314,13 +316,16 @@ def global_candidates(
         M = np.zeros(fshape)
         np.add.at(M, (m - 1 - gi, m - 1 - gj), 1.0)
         C = sfft.irfft2(S * sfft.rfft2(M), fshape)[: full[0], : full[1]]
-        k = int(np.argmax(C))
-        ki, kj = divmod(k, full[1])
-        # shift s = k - (m - 1); cell centre coordinate bookkeeping:
-        # moving point at grid cell g has coordinate g*cell - rad (+cell/2)
-        tx = lo[0] + (ki - (m - 1)) * cell + rad
-        ty = lo[1] + (kj - (m - 1)) * cell + rad
-        per_yaw.append(Candidate((float(tx), float(ty), wrap(float(th))), float(C[ki, kj]) / len(mov)))
+        # several peaks per yaw: a long hall has a true and a shifted fit at the same yaw
+        peaks = (C == maximum_filter(C, size=nms)) & (C > 0.25 * C.max())
+        pk = np.flatnonzero(peaks)
+        pk = pk[np.argsort(-C.ravel()[pk])[:per_yaw_peaks]]
+        for k in pk:
+            ki, kj = divmod(int(k), full[1])
+            # shift s = k - (m - 1); a moving point at grid cell g has coordinate g*cell - rad
+            tx = lo[0] + (ki - (m - 1)) * cell + rad
+            ty = lo[1] + (kj - (m - 1)) * cell + rad
+            per_yaw.append(Candidate((float(tx), float(ty), wrap(float(th))), float(C[ki, kj]) / len(mov)))
     per_yaw.sort(key=lambda c_: -c_.score)
     chosen: list[Candidate] = []
     for cnd in per_yaw:
@@ -347,8 +352,14 @@ class View:
     angle_increment: float
     ranges: np.ndarray
 
-    def conflicts(self, points: np.ndarray, margin: float = 0.3) -> np.ndarray:
-        """Mask of points (in this sensor's frame) that lie in its observed free space."""
+    def conflicts(self, points: np.ndarray, normals: np.ndarray | None = None, margin: float = 0.3,
+                  min_incidence: float = 0.25) -> np.ndarray:
+        """Mask of points (in this sensor's frame) that lie in its observed free space.
+
+        With the points' surface normals, points on surfaces this sensor would see at a
+        grazing angle (|cos incidence| < min_incidence) are never counted: such returns
+        drop out or scatter, so the sensor "seeing past" them proves nothing.
+        """
         p = np.asarray(points, dtype=np.float64)
         rho = np.hypot(p[:, 0], p[:, 1])
         f = (np.arctan2(p[:, 1], p[:, 0]) - self.angle_min) / self.angle_increment
@@ -364,18 +375,29 @@ class View:
             r[inside] = self.ranges[i[inside]]
             seen = np.fmin(seen, r)
         with np.errstate(invalid="ignore"):
-            return np.isfinite(seen) & (seen > rho + np.maximum(margin, 0.05 * rho))
+            out = np.isfinite(seen) & (seen > rho + np.maximum(margin, 0.05 * rho))
+        if normals is not None:
+            cos_inc = np.abs((normals * p).sum(axis=1)) / np.maximum(rho, 1e-9)
+            out &= cos_inc >= min_incidence
+        return out
+
+
+def _rotate(v: np.ndarray, yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.column_stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]])
 
 
 def pose_score(ref: Reference, mov: np.ndarray, pose: Pose, ref_view: View | None, mov_view: View | None,
-               inlier_m: float = 0.10) -> tuple[float, float, float]:
+               inlier_m: float = 0.10, mov_normals: np.ndarray | None = None) -> tuple[float, float, float]:
     """(score, overlap, conflict): overlap share minus the shares of points seen through."""
     ov = overlap_fraction(ref, mov, pose, inlier_m)
     conflict = 0.0
     if ref_view is not None:
-        conflict += float(ref_view.conflicts(transform(mov, pose)).mean())
+        nm = None if mov_normals is None else _rotate(mov_normals, pose[2])
+        conflict += float(ref_view.conflicts(transform(mov, pose), nm).mean())
     if mov_view is not None:
-        conflict += float(mov_view.conflicts(transform(ref.points, invert(pose))).mean())
+        inv = invert(pose)
+        conflict += float(mov_view.conflicts(transform(ref.points, inv), _rotate(ref.normals, inv[2])).mean())
     return ov - 2.0 * conflict, ov, conflict
 
 
@@ -393,7 +415,7 @@ class AlignResult:
     alternatives: list[tuple[Pose, float]] = field(default_factory=list)  # (pose, score) of others
 
 
-def refine(ref: Reference, mov: np.ndarray, start: Pose, keep: float = 0.4, cell: float = 0.2) -> IcpRun:
+def refine(ref: Reference, mov: np.ndarray, start: Pose, keep: float = 0.3, cell: float = 0.2) -> IcpRun:
     """Pull a coarse pose in: a strong trim first (partial overlap), then tighter gates."""
     r = trimmed_icp(ref, mov, start, keep=keep, max_dist=max(5 * cell, 1.0))
     r = trimmed_icp(ref, mov, r.pose, keep=keep, max_dist=0.3)
@@ -409,7 +431,7 @@ def align(
     mov_view: View | None = None,
     seed: int = 0,
     tune: bool = True,
-    keep: float = 0.4,
+    keep: float = 0.3,
     inlier_m: float = 0.10,
     min_overlap: float = 0.15,
     ambiguity_ratio: float = 0.9,
@@ -432,16 +454,26 @@ def align(
         starts = [Candidate((float(init[0]), float(init[1]), float(init[2])), 0.0)]
     else:
         starts = global_candidates(ref.points, mov, cell=cell, yaw_step_deg=yaw_step_deg, top_k=top_k)
+    mov_normals, _ = line_normals(mov)
     refined: list[tuple[IcpRun, float, float, float]] = []
     for cnd in starts:
         r = refine(ref, mov, cnd.pose, keep=keep, cell=cell)
-        refined.append((r, *pose_score(ref, mov, r.pose, ref_view, mov_view, inlier_m)))
-    # best: the pose most of the moving set agrees with and nothing contradicts
-    refined.sort(key=lambda t: (-round(t[1], 3), t[0].rmse))
+        refined.append((r, *pose_score(ref, mov, r.pose, ref_view, mov_view, inlier_m, mov_normals)))
+    # best: the pose most of the moving set agrees with and nothing contradicts; a pose
+    # that puts surfaces where the other sensor looks through is out whenever a
+    # consistent one exists (a true pose has next to no such points)
+    consistent = [t for t in refined if t[3] <= 0.05 and t[2] >= 0.05]
+    if consistent:
+        refined = consistent + [t for t in refined if not (t[3] <= 0.05 and t[2] >= 0.05)]
+        refined[: len(consistent)] = sorted(consistent, key=lambda t: (-round(t[1], 3), t[0].rmse))
+    else:
+        refined.sort(key=lambda t: (-round(t[1], 3), t[0].rmse))
     best, best_score, _, _ = refined[0]
     warnings: list[str] = []
     alternatives: list[tuple[Pose, float]] = []
-    for r, sc, _, _ in refined[1:]:
+    for r, sc, _, cf in refined[1:]:
+        if consistent and (cf > 0.05):
+            continue
         dt, dy = pose_distance(r.pose, best.pose)
         if (dt > 0.3 or dy > math.radians(5)) and all(
                 pose_distance(r.pose, a[0])[0] > 0.3 or pose_distance(r.pose, a[0])[1] > math.radians(5)
@@ -458,7 +490,7 @@ def align(
     if tune:
         k, best = tune_keep(ref, mov, best.pose, seed=seed)
         best = trimmed_icp(ref, mov, best.pose, keep=k, max_dist=0.3)
-    _, ov, conflict = pose_score(ref, mov, best.pose, ref_view, mov_view, inlier_m)
+    _, ov, conflict = pose_score(ref, mov, best.pose, ref_view, mov_view, inlier_m, mov_normals)
     if ov < min_overlap:
         warnings.append(f"small overlap: only {ov:.0%} of the points match the reference")
     if conflict > 0.05:

@@ -1,0 +1,485 @@
+"""Spatiotemporal calibration of a site's lasers: arrays in, poses and clock offsets out.
+
+No files, no bus: `peopleflow calibrate` reads the logs and writes the results; this
+module does the work (`calibrate(recordings, params) -> CalibrationResult`).
+
+Fixed sensors (the crossroads case):
+1. a background model per sensor (`algorithms.background.fit`);
+2. spatial: each non-reference sensor's background onto the reference's with the global
+   search + trimmed point-to-line ICP (`algorithms.icp.align`), free-space checked;
+3. temporal: both sensors' foreground (what is nearer than the background, i.e.
+   people) put into the reference frame with that pose, then the clock offset by
+   correlation, coarse to fine (`algorithms.temporal.foreground_offset`);
+4. iterate: when the backgrounds overlap little, or the pose is ambiguous, the
+   time-aligned foreground (the same people seen by both at the same instant) adds
+   correspondences to ICP, which changes the pose, which changes the foreground's place
+   and so the offset: repeat until pose and offset settle.
+
+Sensors moving together on a platform (no stationary background: e.g. three lasers on a
+robot): the clock offset comes from the platform's yaw rate, which every rigidly
+mounted sensor sees alike (scan-to-scan ICP of each sensor's own scans), and the pose
+from trimmed ICP over many simultaneous scan pairs of the same scene, chosen where the
+platform moves least between the two scans; then iterate the same way.
+
+Poses are in the site frame: the reference sensor's pose from the site file (default
+the origin) composed with the relative pose found. t_ref = t_sensor + time_offset_ms.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .algorithms import background as bg
+from .algorithms import icp, temporal
+from .io.records import Scan
+
+Pose = tuple[float, float, float]
+
+
+@dataclass
+class SensorRecording:
+    """One sensor's recorded scans as arrays, plus what the site file says about it."""
+
+    id: str
+    stamps_ns: np.ndarray  # int64 (n,), the sensor's own clock, increasing
+    ranges: np.ndarray  # float32 (n, beams), metres, NaN = no return
+    angle_min: float
+    angle_increment: float
+    range_max: float = 30.0
+    pose_guess: Pose | None = None  # site-frame pose from the site file, if any
+    source: str = ""  # provenance (file), kept with the background artefact
+
+    @classmethod
+    def from_scans(cls, sensor_id: str, scans: Iterable[Scan], pose_guess: Pose | None = None,
+                   source: str = "", range_max: float | None = None) -> SensorRecording:
+        stamps, rows = [], []
+        a_min = a_inc = None
+        rmax = range_max
+        beams = None
+        for s in scans:
+            if not isinstance(s, Scan):
+                continue
+            if beams is None:
+                beams, a_min, a_inc = len(s.ranges), s.angle_min, s.angle_increment
+                if rmax is None and np.isfinite(s.range_max) and s.range_max > 0:
+                    rmax = float(s.range_max)
+            if len(s.ranges) != beams:
+                continue  # a scan of another geometry cannot join the stack
+            stamps.append(s.stamp_ns)
+            rows.append(np.asarray(s.ranges, dtype=np.float32))
+        if not rows:
+            raise ValueError(f"sensor {sensor_id!r}: no scans to calibrate from")
+        st = np.asarray(stamps, dtype=np.int64)
+        order = np.argsort(st, kind="stable")
+        return cls(sensor_id, st[order], np.stack(rows)[order], float(a_min), float(a_inc),
+                   float(rmax or 30.0), pose_guess, source)
+
+    @property
+    def angles(self) -> np.ndarray:
+        return self.angle_min + self.angle_increment * np.arange(self.ranges.shape[1])
+
+    @property
+    def period_s(self) -> float:
+        return float(np.median(np.diff(self.stamps_ns))) / 1e9 if len(self.stamps_ns) > 1 else 0.0
+
+
+@dataclass
+class CalibrationParams:
+    motion: str = "auto"  # "fixed" | "moving" | "auto" (decided from how static each sensor's view is)
+    # background model
+    min_fraction: float = 0.05
+    # foreground: nearer than the background by max(k std, min_gap)
+    fg_k: float = 3.0
+    fg_min_gap: float = 0.15
+    # a laser sees the near side of a leg: push foreground points along the beam towards
+    # the leg's centre (2 r / pi for r ~ 7 cm) so that two sensors' points of one leg meet
+    fg_push_m: float = 0.045
+    cell_m: float = 0.25  # activity grid
+    max_offset_s: float | None = None  # limit the clock offset search (None: any overlap)
+    iterations: int = 4
+    seed: int = 0
+    tune: bool = True  # differential evolution of ICP's kept share
+    use_foreground: str = "auto"  # "auto" | "always" | "never": foreground pairs in ICP
+    # moving platforms
+    pairs: int = 40  # simultaneous scan pairs used for the pose
+    max_pair_dt_s: float = 0.02
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> CalibrationParams:
+        p = cls()
+        for k, v in d.items():
+            if k in cls.__dataclass_fields__ and k != "file":
+                cur = getattr(p, k)
+                setattr(p, k, type(cur)(v) if cur is not None and not isinstance(cur, str) else v)
+        return p
+
+
+@dataclass
+class SensorFit:
+    x: float
+    y: float
+    yaw: float
+    time_offset_ms: float
+    icp_rmse_m: float = 0.0
+    overlap: float = 1.0
+    keep: float = 1.0
+    time_score: float = 1.0
+    time_peak_ratio: float = float("inf")
+    warnings: list[str] = field(default_factory=list)
+    iterations: int = 0
+
+    def to_json(self, reference: bool = False) -> dict[str, Any]:
+        d: dict[str, Any] = {"x": round(self.x, 6), "y": round(self.y, 6), "yaw": round(self.yaw, 8),
+                             "time_offset_ms": round(self.time_offset_ms, 3)}
+        if not reference:
+            d.update(icp_rmse_m=round(self.icp_rmse_m, 5), overlap=round(self.overlap, 4),
+                     icp_keep=round(self.keep, 3), time_score=round(self.time_score, 4),
+                     iterations=self.iterations)
+            if math.isfinite(self.time_peak_ratio):
+                d["time_peak_ratio"] = round(self.time_peak_ratio, 3)
+            if self.warnings:
+                d["warnings"] = list(self.warnings)
+        return d
+
+
+@dataclass
+class CalibrationResult:
+    reference: str
+    sensors: dict[str, SensorFit]
+    motion: str  # "fixed" | "moving"
+    backgrounds: dict[str, bg.BackgroundModel] = field(default_factory=dict)
+    relative: dict[str, Pose] = field(default_factory=dict)  # pose in the reference sensor's frame
+    warnings: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        """calibration.json per the contract (plus optional fit keys)."""
+        out: dict[str, Any] = {"reference": self.reference,
+                               "sensors": {sid: f.to_json(sid == self.reference) for sid, f in self.sensors.items()},
+                               "motion": self.motion}
+        if self.warnings:
+            out["warnings"] = list(self.warnings)
+        return out
+
+
+# ---------------------------------------------------------------------------- helpers
+
+def _views(model: bg.BackgroundModel) -> icp.View:
+    return icp.View(model.angle_min, model.angle_increment, model.mean)
+
+
+def foreground_points(rec: SensorRecording, model: bg.BackgroundModel, pose: Pose,
+                      params: CalibrationParams) -> temporal.Foreground:
+    """Foreground of every scan, in the frame `pose` maps the sensor into."""
+    r = rec.ranges
+    with np.errstate(invalid="ignore"):
+        gap = np.maximum(params.fg_k * model.std, params.fg_min_gap)
+        fg = np.isfinite(r) & (r > 0) & ((r < model.mean - gap) | ~np.isfinite(model.mean))
+    rows, cols = np.nonzero(fg)
+    rr = r[rows, cols].astype(np.float64) + params.fg_push_m
+    a = rec.angles[cols]
+    xy = icp.transform(np.column_stack([rr * np.cos(a), rr * np.sin(a)]), pose)
+    return temporal.Foreground(rec.stamps_ns, rows, xy)
+
+
+def static_fraction(rec: SensorRecording, model: bg.BackgroundModel, step: int = 5) -> float:
+    """Median share of a scan's returns that agree with the background (fixed: high)."""
+    r = rec.ranges[::step]
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(r)
+        agree = ok & (np.abs(r - model.mean) <= np.maximum(3 * model.std, 0.10))
+    n = ok.sum(axis=1)
+    frac = agree.sum(axis=1) / np.maximum(n, 1)
+    return float(np.median(frac[n > 0])) if (n > 0).any() else 0.0
+
+
+def _scan_points(ranges: np.ndarray, angles: np.ndarray, keep_mask: np.ndarray | None = None) -> np.ndarray:
+    ok = np.isfinite(ranges)
+    if keep_mask is not None:
+        ok &= keep_mask
+    r = ranges[ok].astype(np.float64)
+    a = angles[ok]
+    return np.column_stack([r * np.cos(a), r * np.sin(a)])
+
+
+def _fg_pairs(fa: temporal.Foreground, fb: temporal.Foreground, offset_s: float, max_dt_s: float,
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Foreground points of scans taken at (nearly) the same instant: ref points, other points."""
+    ta = fa.stamps_ns.astype(np.float64) / 1e9
+    tb = fb.stamps_ns.astype(np.float64) / 1e9 + offset_s
+    j = np.clip(np.searchsorted(ta, tb), 1, len(ta) - 1)
+    j = np.where(np.abs(ta[j - 1] - tb) < np.abs(ta[j] - tb), j - 1, j)
+    good_b = np.abs(ta[j] - tb) <= max_dt_s
+    sel_b = good_b[fb.scan_index]
+    sel_a = np.isin(fa.scan_index, j[good_b])
+    return fa.xy[sel_a], fb.xy[sel_b]
+
+
+# ---------------------------------------------------------------------------- fixed sensors
+
+def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.BackgroundModel,
+                     m_oth: bg.BackgroundModel, rel_guess: Pose | None, params: CalibrationParams) -> tuple[Pose, SensorFit]:
+    pa = m_ref.points()
+    pb = m_oth.points()
+    res = icp.align(pa, pb, init=rel_guess, ref_view=_views(m_ref), mov_view=_views(m_oth),
+                    seed=params.seed, tune=params.tune)
+    warnings = list(res.warnings)
+    pose = res.pose
+    fa = foreground_points(ref, m_ref, (0.0, 0.0, 0.0), params)
+    use_fg = params.use_foreground == "always" or (
+        params.use_foreground == "auto" and (res.overlap < 0.3 or any(w.startswith("ambiguous") for w in warnings)))
+    if use_fg and res.alternatives and rel_guess is None:
+        # a symmetric scene: let the moving people decide between the candidate poses
+        best = None
+        for cand in [pose] + [a[0] for a in res.alternatives[:3]]:
+            try:
+                tr = temporal.foreground_offset(fa, foreground_points(oth, m_oth, cand, params), cell=params.cell_m,
+                                                max_offset_s=params.max_offset_s, levels=(60.0, 10.0, 1.0, 0.1))
+            except ValueError:
+                continue
+            if best is None or tr.score > best[1]:
+                best = (cand, tr.score)
+        if best is not None and best[0] is not pose:
+            pose = icp.refine(icp.Reference.of(pa), pb, best[0]).pose
+            warnings = [w for w in warnings if not w.startswith("ambiguous")]
+            warnings.append("pose chosen among symmetric candidates by the people's movement")
+    offset_s: float | None = None
+    tres = None
+    rmse, keep, overlap = res.rmse, res.keep, res.overlap
+    it = 0
+    for it in range(1, params.iterations + 1):  # noqa: B007 (reported)
+        fb = foreground_points(oth, m_oth, pose, params)
+        window = None if offset_s is None else 1.0
+        tres = temporal.foreground_offset(fa, fb, cell=params.cell_m, center_s=offset_s,
+                                          max_offset_s=window if window is not None else params.max_offset_s)
+        changed_t = offset_s is None or abs(tres.offset_s - offset_s) > 0.001
+        offset_s = tres.offset_s
+        if not use_fg:
+            break  # the background pose does not depend on time: settled
+        # time-aligned foreground joins the backgrounds as correspondences
+        fpa, fpb = _fg_pairs(fa, foreground_points(oth, m_oth, (0.0, 0.0, 0.0), params), offset_s,
+                             params.max_pair_dt_s)
+        ra = np.vstack([pa, icp.voxel_downsample(fpa, 0.05)]) if len(fpa) else pa
+        rb = np.vstack([pb, icp.voxel_downsample(fpb, 0.05)]) if len(fpb) else pb
+        r2 = icp.trimmed_icp(icp.Reference.of(ra), rb, pose, keep=keep, max_dist=0.3)
+        dt, dyaw = icp.pose_distance(r2.pose, pose)
+        pose = r2.pose
+        rmse = r2.rmse
+        if dt < 0.001 and dyaw < math.radians(0.01) and not changed_t:
+            break
+    assert tres is not None
+    warnings += tres.warnings
+    fit = SensorFit(0.0, 0.0, 0.0, offset_s * 1e3, rmse, overlap, keep, tres.score, tres.peak_ratio,
+                    warnings, it)
+    return pose, fit
+
+
+# ---------------------------------------------------------------------------- moving platforms
+
+@dataclass
+class _EgoMotion:
+    t_ns: np.ndarray  # mid times of consecutive scan pairs
+    yaw_rate: np.ndarray  # rad/s
+    speed: np.ndarray  # m/s of the sensor
+
+
+def ego_motion(rec: SensorRecording, mask: np.ndarray | None = None, keep: float = 0.8) -> _EgoMotion:
+    """Scan-to-scan ICP of one sensor's own scans: its yaw rate and speed over time."""
+    ang = rec.angles
+    prev_ref = None
+    pose: Pose = (0.0, 0.0, 0.0)
+    ts, w, v = [], [], []
+    for i in range(len(rec.stamps_ns)):
+        pts = icp.voxel_downsample(_scan_points(rec.ranges[i], ang, mask), 0.05)
+        if len(pts) < 20:
+            prev_ref = None
+            continue
+        if prev_ref is not None:
+            dt = (rec.stamps_ns[i] - rec.stamps_ns[i - 1]) / 1e9
+            r = icp.trimmed_icp(prev_ref, pts, pose, keep=keep, max_dist=0.5, max_iter=30)
+            pose = r.pose
+            if dt > 0:
+                ts.append((rec.stamps_ns[i] + rec.stamps_ns[i - 1]) // 2)
+                w.append(pose[2] / dt)
+                v.append(math.hypot(pose[0], pose[1]) / dt)
+        try:
+            prev_ref = icp.Reference.of(pts)
+        except ValueError:
+            prev_ref = None
+    return _EgoMotion(np.asarray(ts, dtype=np.int64), np.asarray(w), np.asarray(v))
+
+
+def _self_mask(model: bg.BackgroundModel, rec: SensorRecording) -> np.ndarray:
+    """Beams that see the platform itself: a steady return in most scans of a moving sensor."""
+    frac = model.count / max(len(rec.stamps_ns), 1)
+    return ~(np.isfinite(model.mean) & (frac > 0.6) & (model.std < 0.05))
+
+
+def _calibrate_moving(ref: SensorRecording, oth: SensorRecording, m_ref: bg.BackgroundModel,
+                      m_oth: bg.BackgroundModel, rel_guess: Pose | None, params: CalibrationParams,
+                      ego_cache: dict[str, _EgoMotion]) -> tuple[Pose, SensorFit]:
+    mask_a, mask_b = _self_mask(m_ref, ref), _self_mask(m_oth, oth)
+    for rec, mask in ((ref, mask_a), (oth, mask_b)):
+        if rec.id not in ego_cache:
+            ego_cache[rec.id] = ego_motion(rec, mask)
+    ea, eb = ego_cache[ref.id], ego_cache[oth.id]
+    warnings: list[str] = []
+    tres = temporal.signal_offset(ea.t_ns, ea.yaw_rate, eb.t_ns, eb.yaw_rate, max_offset_s=params.max_offset_s)
+    offset_s = tres.offset_s
+    warnings += tres.warnings
+    ang_a, ang_b = ref.angles, oth.angles
+    ta = ref.stamps_ns.astype(np.float64) / 1e9
+    tw = ea.t_ns.astype(np.float64) / 1e9
+    pose = rel_guess
+    rmse, keep, overlap = 0.0, 0.6, 0.0
+    it = 0
+    for it in range(1, params.iterations + 1):  # noqa: B007 (reported)
+        # pairs: each other-scan with the reference scan nearest on the reference clock,
+        # ranked by how far the platform can have moved between the two
+        tb = oth.stamps_ns.astype(np.float64) / 1e9 + offset_s
+        j = np.clip(np.searchsorted(ta, tb), 1, len(ta) - 1)
+        j = np.where(np.abs(ta[j - 1] - tb) < np.abs(ta[j] - tb), j - 1, j)
+        dt = np.abs(ta[j] - tb)
+        k = np.clip(np.searchsorted(tw, tb), 0, max(len(tw) - 1, 0))
+        wv = np.abs(ea.yaw_rate[k]) if len(tw) else np.zeros(len(tb))
+        sv = ea.speed[k] if len(tw) else np.zeros(len(tb))
+        motion = dt * (wv * 5.0 + sv)  # metres a point 5 m away can have moved
+        order = np.argsort(motion)
+        chosen = [int(i) for i in order if dt[i] <= max(params.max_pair_dt_s, 0.6 * oth.period_s)][: params.pairs]
+        if not chosen:
+            chosen = [int(i) for i in order[: params.pairs]]
+        refs, movs = [], []
+        for i in chosen:
+            a_pts = icp.voxel_downsample(_scan_points(ref.ranges[j[i]], ang_a, mask_a), 0.03)
+            b_pts = icp.voxel_downsample(_scan_points(oth.ranges[i], ang_b, mask_b), 0.03)
+            if len(a_pts) >= 20 and len(b_pts) >= 20:
+                refs.append(a_pts)
+                movs.append(b_pts)
+        if not refs:
+            raise ValueError(f"sensor {oth.id!r}: no usable simultaneous scans with {ref.id!r}")
+        if pose is None:
+            # no guess: global search on the stillest pair, confirmed by the next ones
+            cands = []
+            for q in range(min(3, len(refs))):
+                ar = icp.align(refs[q], movs[q], seed=params.seed, tune=False)
+                cands.append(ar)
+            scores = []
+            for c in cands:
+                s = np.mean([icp.overlap_fraction(icp.Reference.of(refs[q]), movs[q], c.pose)
+                             for q in range(min(8, len(refs)))])
+                scores.append(s)
+            pose = cands[int(np.argmax(scores))].pose
+        new_pose, rmse, keep = multi_icp(refs, movs, pose, params)
+        overlap = float(np.mean([icp.overlap_fraction(icp.Reference.of(a), b, new_pose) for a, b in zip(refs, movs, strict=True)]))
+        d, dyaw = icp.pose_distance(new_pose, pose)
+        pose = new_pose
+        if it > 1 and d < 0.001 and dyaw < math.radians(0.01):
+            break
+    fit = SensorFit(0.0, 0.0, 0.0, offset_s * 1e3, rmse, overlap, keep, tres.score, tres.peak_ratio, warnings, it)
+    return pose, fit
+
+
+def multi_icp(refs: list[np.ndarray], movs: list[np.ndarray], init: Pose, params: CalibrationParams,
+              ) -> tuple[Pose, float, float]:
+    """One rigid pose for many (reference scan, other scan) pairs: all pairs stacked in one
+    trimmed ICP, the kept share tuned by differential evolution."""
+    # each pair finds its correspondences in its own reference scan; the residual rows of
+    # all pairs are trimmed together and solved for the one pose
+    prepared = [icp.Reference.of(a) for a in refs]
+
+    def run(keep: float, start: Pose) -> icp.IcpRun:
+        return _multi_trimmed(prepared, movs, start, keep)
+
+    from scipy.optimize import differential_evolution
+
+    cache: dict[int, icp.IcpRun] = {}
+
+    def psi(v: np.ndarray) -> float:
+        key = int(round(float(v[0]) * 100))
+        if key not in cache:
+            cache[key] = run(key / 100.0, init)
+        return (cache[key].rmse + 1e-4) / (key / 100.0) ** 2
+
+    if params.tune:
+        res = differential_evolution(psi, [(0.3, 1.0)], seed=params.seed, maxiter=6, popsize=5, tol=1e-3,
+                                     polish=False, init="sobol")
+        keep = int(round(float(res.x[0]) * 100)) / 100.0
+    else:
+        keep = 0.7
+    r = run(keep, init)
+    r = run(keep, r.pose)
+    return r.pose, r.rmse, keep
+
+
+def _multi_trimmed(refs: list[icp.Reference], movs: list[np.ndarray], init: Pose, keep: float,
+                   max_iter: int = 40, max_dist: float = 0.5) -> icp.IcpRun:
+    pose = init
+    rmse = float("inf")
+    it = 0
+    kept = 0
+    for it in range(1, max_iter + 1):  # noqa: B007 (reported)
+        A_rows, y_rows, res_all = [], [], []
+        for ref, mov in zip(refs, movs, strict=True):
+            q = icp.transform(mov, pose)
+            d, idx = ref.tree.query(q, distance_upper_bound=max_dist)
+            ok = np.isfinite(d)
+            qs, a = q[ok], ref.points[idx[ok]]
+            nrm = ref.normals[idx[ok]]
+            good = ref.quality[idx[ok]] > 0.6
+            diff = qs - a
+            perp = np.column_stack([-qs[:, 1], qs[:, 0]])
+            # point-to-line where the line is defined, point-to-point elsewhere (as rows)
+            n_ = np.where(good[:, None], nrm, diff / np.maximum(np.hypot(diff[:, 0], diff[:, 1]), 1e-9)[:, None])
+            A_rows.append(np.column_stack([n_[:, 0], n_[:, 1], (n_ * perp).sum(axis=1)]))
+            y_rows.append(-(n_ * diff).sum(axis=1))
+            res_all.append(np.hypot(diff[:, 0], diff[:, 1]))
+        A = np.vstack(A_rows)
+        y = np.concatenate(y_rows)
+        dists = np.concatenate(res_all)
+        if len(dists) < 10:
+            break
+        n_keep = max(3, int(round(keep * len(dists))))
+        sel = np.argpartition(dists, n_keep - 1)[:n_keep] if n_keep < len(dists) else np.arange(len(dists))
+        kept = len(sel)
+        rmse = float(np.sqrt(np.mean(y[sel] ** 2)))
+        delta, *_ = np.linalg.lstsq(A[sel], y[sel], rcond=None)
+        pose = icp.compose((float(delta[0]), float(delta[1]), float(delta[2])), pose)
+        if np.abs(delta).max() < 1e-6:
+            break
+    return icp.IcpRun(pose, rmse, it, kept)
+
+
+# ---------------------------------------------------------------------------- entry point
+
+def calibrate(recordings: list[SensorRecording], params: CalibrationParams | None = None) -> CalibrationResult:
+    """Poses and clock offsets of every sensor; the first recording is the reference."""
+    params = params or CalibrationParams()
+    if not recordings:
+        raise ValueError("no sensor to calibrate")
+    ref = recordings[0]
+    ref_pose: Pose = ref.pose_guess or (0.0, 0.0, 0.0)
+    models = {r.id: bg.fit(r.ranges, r.angle_min, r.angle_increment, range_max=r.range_max,
+                           min_fraction=params.min_fraction) for r in recordings}
+    motion = params.motion
+    if motion == "auto":
+        fr = [static_fraction(r, models[r.id]) for r in recordings]
+        motion = "fixed" if min(fr) >= 0.5 else "moving"
+    result = CalibrationResult(ref.id, {ref.id: SensorFit(*ref_pose, 0.0)}, motion, models)
+    result.relative[ref.id] = (0.0, 0.0, 0.0)
+    ego_cache: dict[str, _EgoMotion] = {}
+    for oth in recordings[1:]:
+        guess = icp.compose(icp.invert(ref_pose), oth.pose_guess) if oth.pose_guess is not None else None
+        if motion == "fixed":
+            rel, fit = _calibrate_fixed(ref, oth, models[ref.id], models[oth.id], guess, params)
+        else:
+            rel, fit = _calibrate_moving(ref, oth, models[ref.id], models[oth.id], guess, params, ego_cache)
+        site = icp.compose(ref_pose, rel)
+        fit.x, fit.y, fit.yaw = site
+        result.sensors[oth.id] = fit
+        result.relative[oth.id] = rel
+        result.warnings += [f"{oth.id}: {w}" for w in fit.warnings]
+    return result
