@@ -26,7 +26,14 @@ years old and each sensor has its own clock); publish time is the message's own
 The message path is hand-written (one struct.pack and two bytearray appends per
 message) because mcap's `Writer.add_message` costs ~12 us a message, which is
 most of the recorder's budget at 5,000 scans/s; every other record is built with
-the `mcap` package's record classes, and files read back with its readers.
+the `mcap` package's record classes, and files read back with its readers
+(mcap's make_reader / StreamReader, CRCs validated, in the tests). Full chunks
+are compressed and written by one worker thread (zstd releases the GIL), so
+the bus loop goes on while the previous chunk is compressed.
+
+Size rotation counts compressed bytes: the file plus what is still queued or in
+memory at the compression ratio seen so far, so files come out at about
+`rotate_mb` (plus at most one chunk).
 """
 
 from __future__ import annotations
@@ -434,6 +441,8 @@ class CaptureWriter:
     `resume=False` starts a new capture: files of an earlier capture with the
     same base name in the folder are removed (reported in stats.removed).
     `resume=True` (a restarted recorder) keeps them and continues numbering.
+    `flush()` returns once the data is written to the OS (`fsync=True` also
+    syncs it to disk, for power loss, at some cost every flush).
     """
 
     def __init__(
