@@ -449,10 +449,10 @@ def test_occlusion_and_mixed_pixels():
 
 
 def test_truth_beams_count_returns_on_each_person():
-    sc = presets.get("corridor", crowd=3.0)
+    sc = presets.get("corridor", crowd=4.0)
     last_other = np.zeros(0, dtype=np.int64)
     checked = seen = 0
-    for fr in iter_simulation(sc, 8.0, seed=4):
+    for fr in iter_simulation(sc, 15.0, seed=4):
         if fr.truth is None:
             last_other = fr.hits
             continue
@@ -461,4 +461,10 @@ def test_truth_beams_count_returns_on_each_person():
             assert beams == expect
             checked += 1
             seen += beams > 0
-    assert checked > 100 and 0 < seen < checked  # some people are out of view in the hallways
+    assert checked > 100 and seen > 0.8 * checked
+
+
+def test_some_people_are_hidden_in_the_hall(hall_run):
+    # Occlusion and the hallways' far ends: not everyone present is seen all the time.
+    beams = np.array([r.beams for r in hall_run.truth_tracks])
+    assert 0.01 < np.mean(beams == 0) < 0.5
