@@ -17,6 +17,7 @@ from peopleflow import graph, messages
 from peopleflow.bus import Bus
 from peopleflow.config import load_site
 from peopleflow.io.capture import read_capture
+from peopleflow.io.mcap_writer import capture_set
 from peopleflow.io.recover import is_indexed
 from peopleflow.services.recorder import kind_of_key
 from recorder_util import scan_payloads, start_recorder, write_site
@@ -126,11 +127,11 @@ async def test_every_kind_is_recorded_on_its_channel_with_its_schema(tmp_path, m
     assert (out / "detections.csv").read_text().splitlines()[1] == "1375192800041,1.0000,2.0000,0.9000"
 
 
-async def test_acks_cover_every_scan_and_a_sigterm_closes_the_capture(tmp_path, monkeypatch):
+async def test_acks_cover_every_scan_and_a_sigterm_closes_the_rotated_capture(tmp_path, monkeypatch):
     name = unique_site_name("ack")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     monkeypatch.setenv("PEOPLEFLOW_BUS", endpoint)
-    site_path = write_site(tmp_path, name)
+    site_path = write_site(tmp_path, name, recorder="rotate_mb = 2.0\nchunk_mb = 0.25")
     site = load_site(site_path)
     out = tmp_path / "out"
     n = 3000
@@ -166,9 +167,11 @@ async def test_acks_cover_every_scan_and_a_sigterm_closes_the_capture(tmp_path, 
                 proc.kill()
                 proc.wait()
     assert proc.returncode == 0, stderr
-    assert is_indexed(out / "capture.mcap")
+    files = capture_set(out)
+    assert len(files) >= 3 and files[0].name == "capture.mcap"  # [recorder] rotate_mb took effect
+    assert all(is_indexed(f) for f in files)  # every file closed, the last one by the SIGTERM
     seqs = [m["seq"] for _t, m, _l in read_capture(out, kinds=["scan"])]
-    assert seqs == list(range(n))
+    assert seqs == list(range(n))  # nothing lost or doubled across the file boundaries
 
 
 # --- the Foxglove mirror, without a bus ---
