@@ -10,7 +10,8 @@ Names (`NAMES`):
   paper's logs): t_ref = t_hokuyo + 25364.
 - `corridor`: a 12 m x 3 m corridor, open at both ends, a niche and a box for ICP, the same
   two sensors, fewer people: small and fast for tests.
-- `room`: a closed 8 m x 5 m room with one SICK and nobody in it (background only).
+- `room`: a closed 8 m x 5 m room with one SICK in a corner, turned 45 deg, and nobody in
+  it (background only).
 
 The maps are drawn in a convenient drawing frame and moved so that the reference sensor
 (the SICK) is at (0, 0, 0) of the site frame, which is then the frame of the site file.
@@ -150,7 +151,7 @@ def room() -> Scenario:
     segs = box_segments(0.0, 0.0, 8.0, 5.0).tolist() + box_segments(5.0, 4.0, 6.0, 5.0).tolist()
     world = World(segments=np.array(segs), circles=[(2.0, 3.0)], radii=[0.2], walkable=[(1, 1, 7, 4)])
     sensors = [SensorSpec("sick", "sick_lms1xx", 0.3, 0.3, math.pi / 4)]
-    return Scenario("room", world, sensors, portals=[], arrivals_per_min=0.0, warmup_s=0.0)
+    return _rebase("room", world, sensors, [], [], arrivals_per_min=0.0, warmup_s=0.0)
 
 
 _BUILDERS = {"hall": hall, "corridor": corridor, "room": room}
