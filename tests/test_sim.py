@@ -468,3 +468,16 @@ def test_some_people_are_hidden_in_the_hall(hall_run):
     # Occlusion and the hallways' far ends: not everyone present is seen all the time.
     beams = np.array([r.beams for r in hall_run.truth_tracks])
     assert 0.01 < np.mean(beams == 0) < 0.5
+
+
+@pytest.mark.parametrize("name", presets.NAMES)
+def test_every_preset_runs_with_the_reference_at_the_origin(name: str):
+    sc = presets.get(name)
+    ref = sc.sensors[0]
+    assert (ref.x, ref.y, ref.yaw, ref.time_offset_ms) == (0.0, 0.0, 0.0, 0.0)
+    res = simulate(sc, 2.0, seed=1)
+    for spec in sc.sensors:
+        scans = res.scans[spec.id]
+        assert len(scans) >= int(2.0 * spec.rate_hz) - 1
+        # The background is there: most beams return something.
+        assert np.mean(np.isfinite(scans[0].ranges)) > 0.5
