@@ -481,3 +481,15 @@ def test_every_preset_runs_with_the_reference_at_the_origin(name: str):
         assert len(scans) >= int(2.0 * spec.rate_hz) - 1
         # The background is there: most beams return something.
         assert np.mean(np.isfinite(scans[0].ranges)) > 0.5
+
+
+def test_one_sensor_alone_sees_what_it_sees_in_the_full_run():
+    sc = presets.get("corridor", crowd=3.0)
+    full = [fr for fr in iter_simulation(sc, 4.0, seed=9) if fr.sensor == "hokuyo"]
+    alone = list(iter_simulation(presets.get("corridor", crowd=3.0), 4.0, seed=9, only=["hokuyo"]))
+    assert len(alone) == len(full) and {fr.sensor for fr in alone} == {"hokuyo"}
+    for a, b in zip(alone, full, strict=True):
+        assert a.scan.stamp_ns == b.scan.stamp_ns and a.scan.line == b.scan.line
+        assert np.array_equal(a.scan.ranges, b.scan.ranges, equal_nan=True)
+    with pytest.raises(KeyError):
+        next(iter_simulation(sc, 1.0, only=["nope"]))

@@ -26,7 +26,7 @@ angle_increment, range_max)`: true pose in the site frame; t_ref = t_sensor + ti
 from __future__ import annotations
 
 import heapq
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -118,10 +118,18 @@ def _event_row(e: TruthEvent, epoch_ms: int) -> EventRow:
     return EventRow(round(epoch_ms + e.t_s * 1000.0, 3), e.track_id, e.event, e.x, e.y, e.angle, e.portal)
 
 
-def iter_simulation(scenario: Scenario, duration_s: float, seed: int = 0) -> Iterator[Frame]:
-    """Stream the scans of every sensor in true-time order (see the module docstring)."""
+def iter_simulation(scenario: Scenario, duration_s: float, seed: int = 0,
+                    only: Iterable[str] | None = None) -> Iterator[Frame]:
+    """Stream the scans of every sensor in true-time order (see the module docstring).
+
+    `only`: yield frames of these sensors alone (e.g. one simulated driver per sensor). The
+    crowd still moves at every sensor's scan times, so each sensor sees exactly what it sees
+    in the full run; truth `beams` then counts the returns of the yielded sensors only."""
     if not scenario.sensors:
         raise ValueError(f"scenario {scenario.name!r} has no sensor")
+    wanted = None if only is None else set(only)
+    if wanted is not None and not wanted <= {s.id for s in scenario.sensors}:
+        raise KeyError(f"scenario {scenario.name!r} has no sensor {sorted(wanted - {s.id for s in scenario.sensors})}")
     ss = np.random.SeedSequence(seed)
     crowd_seed, *sensor_seeds = ss.spawn(1 + len(scenario.sensors))
     crowd_rng = np.random.default_rng(crowd_seed)
@@ -153,9 +161,12 @@ def iter_simulation(scenario: Scenario, duration_s: float, seed: int = 0) -> Ite
         if lid.spec.scan_drop > 0 and lid.rng.random() < lid.spec.scan_drop:
             pending_events.extend(events)
             continue
+        written[k] += 1
+        if wanted is not None and lid.spec.id not in wanted:
+            pending_events.extend(events)
+            continue
         events = pending_events + events
         pending_events = []
-        written[k] += 1
         centres, radii, owner = crowd.leg_circles()
         ranges, hit = lid.measure(centres, radii)
         hits = np.where(hit >= 0, owner[np.maximum(hit, 0)] if len(owner) else 0, 0)
