@@ -232,21 +232,34 @@ def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.Backg
     fa = foreground_points(ref, m_ref, (0.0, 0.0, 0.0), params)
     use_fg = params.use_foreground == "always" or (
         params.use_foreground == "auto" and (res.overlap < 0.3 or any(w.startswith("ambiguous") for w in warnings)))
-    if use_fg and res.alternatives and rel_guess is None:
-        # a symmetric scene: let the moving people decide between the candidate poses
+    rivals = [a[0] for a in res.alternatives if a[1] > 0.05][:6]
+    if rivals and rel_guess is None:
+        # several poses fit the walls about as well (long halls, corridors, symmetric
+        # rooms): the people decide, since only the true pose makes both sensors see
+        # them in the same places at (some) same times
         best = None
-        for cand in [pose] + [a[0] for a in res.alternatives[:3]]:
+        first = 0.0
+        ref_pts = icp.Reference.of(pa)
+        for cand in [pose] + rivals:
+            cand = cand if cand is pose else icp.trimmed_icp(ref_pts, pb, cand, keep=res.keep, max_dist=0.3).pose
             try:
                 tr = temporal.foreground_offset(fa, foreground_points(oth, m_oth, cand, params), cell=params.cell_m,
                                                 max_offset_s=params.max_offset_s, levels=(60.0, 10.0, 1.0, 0.1))
             except ValueError:
                 continue
-            if best is None or tr.score > best[1]:
-                best = (cand, tr.score)
-        if best is not None and best[0] is not pose:
-            pose = icp.refine(icp.Reference.of(pa), pb, best[0]).pose
-            warnings = [w for w in warnings if not w.startswith("ambiguous")]
-            warnings.append("pose chosen among symmetric candidates by the people's movement")
+            score = tr.score if tr.cells >= 5 else 0.0
+            if cand is pose:
+                first = score
+            if best is None or score > best[1]:
+                best = (cand, score)
+        if best is not None and best[0] is not pose and best[1] > 1.5 * max(first, 0.02):
+            res = icp.align(pa, pb, init=best[0], ref_view=_views(m_ref), mov_view=_views(m_oth),
+                            seed=params.seed, tune=params.tune)
+            pose = res.pose
+            warnings = [w for w in warnings if not w.startswith("ambiguous")] + [
+                w for w in res.warnings if w not in warnings]
+            warnings.append("pose chosen among similar fits by the people's movement")
+            use_fg = params.use_foreground != "never"
     offset_s: float | None = None
     tres = None
     rmse, keep, overlap = res.rmse, res.keep, res.overlap
