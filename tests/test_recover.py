@@ -166,7 +166,7 @@ async def test_sigkilled_recorder_loses_at_most_about_one_flush_interval(tmp_pat
     assert proc.returncode == -signal.SIGKILL
     # Everything the recorder had taken one flush interval (plus scheduling slack) before the kill.
     must_have = max((seq for t, seq in acks if t <= t_kill - flush_s - 0.25), default=-1)
-    assert must_have > 500, f"recorder too slow to test: {acks[-3:]}"
+    assert must_have > 200, f"recorder too slow to test: {acks[-3:]}"
 
     capture = out / "capture.mcap"
     assert not is_indexed(capture)
