@@ -139,7 +139,7 @@ def test_retention_keeps_the_newest_files(tmp_path):
     assert [m.data for m in iter_raw(tmp_path)] == pays[40:]
 
 
-def test_new_capture_replaces_an_old_one_and_resume_continues_it(tmp_path):
+def test_new_capture_moves_an_old_one_aside_and_resume_continues_it(tmp_path):
     key = KEYS.scan("sick")
     pays = scan_payloads("sick", 20, variants=2)
     with CaptureWriter(tmp_path, rotate_s=1.0) as w:
@@ -155,8 +155,10 @@ def test_new_capture_replaces_an_old_one_and_resume_continues_it(tmp_path):
     assert [m.data for m in iter_raw(tmp_path)] == pays
     with CaptureWriter(tmp_path) as w:  # a new run: starts over at capture.mcap
         w.write(key, pays[0], T0, 0, bus_channel(key, "scan"))
-        assert len(w.stats.removed) == 4
+        assert len(w.stats.moved) == 4
     assert [f.name for f in capture_set(tmp_path)] == ["capture.mcap"]
+    (aside,) = tmp_path.glob("capture-earlier-*")  # the earlier capture is kept, out of the way
+    assert [m.data for m in iter_raw(aside)] == pays
     assert (tmp_path / "notes.mcap.txt").exists()
 
 

@@ -423,7 +423,8 @@ class WriterStats:
     bytes_in: int = 0
     files: int = 0
     flushes: int = 0
-    removed: list[Path] = field(default_factory=list)
+    removed: list[Path] = field(default_factory=list)  # deleted by retention
+    moved: list[Path] = field(default_factory=list)  # an earlier capture moved aside on start
 
 
 class CaptureWriter:
@@ -439,7 +440,8 @@ class CaptureWriter:
     transforms there so each file stands alone).
 
     `resume=False` starts a new capture: files of an earlier capture with the
-    same base name in the folder are removed (reported in stats.removed).
+    same base name in the folder are moved into a subfolder
+    `<base>-earlier-<time of its last file>/` (reported in stats.moved), never deleted.
     `resume=True` (a restarted recorder) keeps them and continues numbering.
     `flush()` returns once the data is written to the OS (`fsync=True` also
     syncs it to disk, for power loss, at some cost every flush).
@@ -494,9 +496,19 @@ class CaptureWriter:
         if resume:
             self._next_index = (capture_index(existing[-1], base) + 1) if existing else 0
         else:
-            for p in existing:
-                p.unlink()
-                self.stats.removed.append(p)
+            if existing:
+                # Never delete a capture on start: move it aside (a restart that was not flagged
+                # as one must not cost the data so far); `peopleflow export` can still read it.
+                stamp = time.strftime("%Y%m%dT%H%M%S", time.localtime(existing[-1].stat().st_mtime))
+                aside = self.folder / f"{base}-earlier-{stamp}"
+                n = 1
+                while aside.exists():
+                    n += 1
+                    aside = self.folder / f"{base}-earlier-{stamp}-{n}"
+                aside.mkdir()
+                for p in existing:
+                    p.rename(aside / p.name)
+                    self.stats.moved.append(aside / p.name)
             self._next_index = 0
         self._open()
 

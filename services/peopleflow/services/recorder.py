@@ -24,7 +24,9 @@ Then it closes the current file (summary and indexes) and the CSVs.
 
 Options: `ctx.options.out_dir` (default: the current folder); `extra["resume"]`
 = True for a restarted recorder (continue the capture numbering and append to
-the CSVs instead of starting over). Site `[recorder]`: flush_s, rotate_mb,
+the CSVs instead of starting over; without it an earlier capture in the folder
+is moved aside into capture-earlier-<time>/, never deleted, and the CSVs start
+over). Site `[recorder]`: flush_s, rotate_mb,
 rotate_s, retention_files (config.RecorderConfig), and the raw keys
 `zstd_level` (default 1 with --fast, 3 otherwise), `chunk_mb` (1),
 `foxglove` (true), `foxglove_scan_hz` (5; 0 = every scan), `fsync` (false).
@@ -124,8 +126,9 @@ class Recorder:
             attachments=attachments,
             on_new_file=self.mirror.on_new_file if self.mirror else None,
         )
-        for p in self.writer.stats.removed:
-            ctx.report(f"recorder: removed {p} of an earlier capture in {out_dir}")
+        if self.writer.stats.moved:
+            ctx.report(f"recorder: an earlier capture in {out_dir} ({len(self.writer.stats.moved)} files) "
+                       f"was moved to {self.writer.stats.moved[0].parent}")
         self.csv = CsvOutputs(out_dir, mobile=site.reference.mobile, append=resume)
         self.producers = set(graph.producers(site, self.mode))
         self.ended: set[str] = set()
