@@ -23,7 +23,38 @@ from peopleflow import evaluation as ev
 from peopleflow.algorithms.background import fit
 from peopleflow.algorithms.detectors import make_detector
 from peopleflow.algorithms.pipeline import Chain, Params, SensorCal, SensorStage, run_scans
-from peopleflow.sim import presets, simulate
+from peopleflow.sim import presets
+from peopleflow.sim.simulate import SimResult, iter_simulation, sensor_infos, truth_rows
+
+OBSERVABLE_S = 0.5  # a truth person counts while some sensor hit them within this time
+
+
+def simulate_with_visibility(scenario, duration_s: float, seed: int) -> tuple[SimResult, set[tuple[int, int]]]:
+    """simulate(), plus which truth rows are observable: (t_ms, track_id) of people some
+    sensor's beams hit within OBSERVABLE_S (people in closed hallways, or hidden for
+    long, are "don't care" in the second MOTA figure)."""
+    res = SimResult(scenario=scenario, duration_s=float(duration_s), seed=seed, sensors=sensor_infos(scenario),
+                    portals=list(scenario.portals), world=scenario.world, scans={s.id: [] for s in scenario.sensors})
+    seen: dict[int, list[float]] = {}
+    for fr in iter_simulation(scenario, duration_s, seed):
+        res.scans[fr.sensor].append(fr.scan)
+        res.truth_events.extend(fr.events)
+        rows, _ = truth_rows(fr)
+        res.truth_tracks.extend(rows)
+        for pid in np.unique(fr.hits[fr.hits > 0]):
+            seen.setdefault(int(pid), []).append(fr.t_ns / 1e9)
+    obs = set()
+    arrays = {pid: np.array(ts) for pid, ts in seen.items()}
+    for r in res.truth_tracks:
+        ts = arrays.get(r.track_id)
+        if ts is None:
+            continue
+        t = r.t_ms / 1e3  # the reference clock is the true clock in the simulator
+        i = int(np.searchsorted(ts, t))
+        near = [abs(ts[j] - t) for j in (i - 1, i) if 0 <= j < len(ts)]
+        if near and min(near) <= OBSERVABLE_S:
+            obs.add((r.t_ms, r.track_id))
+    return res, obs
 
 
 def chain_for(result, params: Params | None = None) -> Chain:
@@ -38,19 +69,26 @@ def chain_for(result, params: Params | None = None) -> Chain:
     return Chain(stages, result.sensors[0].id, portals, params)
 
 
-def evaluate(result, chain: Chain, threshold: float = 0.5) -> dict[str, float]:
+def evaluate(result, chain: Chain, threshold: float = 0.5, observable: set | None = None) -> dict[str, float]:
     truth = ev.frames_from_rows(result.truth_tracks)
     hyp = ev.frames_from_rows(chain.tracks)
     mot = ev.clear_mot(truth, hyp, threshold)
+    mota_obs = float("nan")
+    if observable is not None:
+        for t, objs in truth.items():
+            for o in objs:
+                o.care = (t, o.id) in observable
+        mot_o = ev.clear_mot(truth, hyp, threshold)
+        mota_obs = mot_o.mota
     dets: dict[float, list[ev.Obj]] = {}
     for d in chain.detections:
         dets.setdefault(d.t_ms, []).append(ev.Obj(-1, d.x, d.y, "", d.score))
     det = ev.detection_ap(truth, dets, threshold)
     tev = [ev.EventRec(e.t_ms, e.track_id, e.event, e.x, e.y, e.portal) for e in result.truth_events]
-    hev = [ev.EventRec(e.t_ns / 1e6, e.track_id, e.event, e.x, e.y, e.portal) for e in chain.events]
+    hev = [ev.EventRec(e.t_ns / 1_000_000, e.track_id, e.event, e.x, e.y, e.portal) for e in chain.events]
     es = ev.event_scores(tev, hev)
     return dict(
-        mota=mot.mota, motp=mot.motp, idsw=mot.id_switches, fp=mot.false_positives, miss=mot.misses,
+        mota_obs=mota_obs, mota=mot.mota, motp=mot.motp, idsw=mot.id_switches, fp=mot.false_positives, miss=mot.misses,
         gt=mot.gt, truth_ids=mot.truth_ids, hyp_ids=mot.hyp_ids, state_acc=mot.state_accuracy,
         enter_exit_f1=es.f1(("enter", "exit")), walk_stop_f1=es.f1(("walk", "stop")),
         ap=det.ap, det_recall=det.recall, det_precision=det.precision,
@@ -66,29 +104,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threshold", type=float, default=0.5)
     ap.add_argument("--out", type=Path, help="write each seed's CSVs below this folder")
     args = ap.parse_args(argv)
-    print(f"{'seed':>4} {'MOTA':>6} {'MOTP':>5} {'IDsw':>4} {'FP':>5} {'miss':>5} {'GT':>6} {'ids t/h':>8} "
+    print(f"{'seed':>4} {'MOTAobs':>7} {'MOTA':>6} {'MOTP':>5} {'IDsw':>4} {'FP':>5} {'miss':>5} {'GT':>6} {'ids t/h':>8} "
           f"{'ent/ex F1':>9} {'w/s F1':>6} {'state':>6} {'AP':>5} {'ms/frame':>8}")
     rows = []
     for seed in args.seeds:
         sc = presets.get(args.preset, crowd=args.crowd)
-        result = simulate(sc, args.duration, seed=seed)
+        result, observable = simulate_with_visibility(sc, args.duration, seed)
         chain = chain_for(result)
         t0 = time.perf_counter()
         run_scans(chain, result.scans)
         dt = time.perf_counter() - t0
-        m = evaluate(result, chain, args.threshold)
+        m = evaluate(result, chain, args.threshold, observable)
         m["ms_per_frame"] = 1e3 * dt / max(chain.frames, 1)
         rows.append(m)
         if args.out:
             from peopleflow.algorithms.pipeline import write_csvs
 
             write_csvs(chain, args.out / f"seed{seed}")
-        print(f"{seed:>4} {m['mota']:6.3f} {m['motp']:5.3f} {m['idsw']:4d} {m['fp']:5d} {m['miss']:5d} {m['gt']:6d} "
+        print(f"{seed:>4} {m['mota_obs']:7.3f} {m['mota']:6.3f} {m['motp']:5.3f} {m['idsw']:4d} {m['fp']:5d} {m['miss']:5d} {m['gt']:6d} "
               f"{m['truth_ids']:>3}/{m['hyp_ids']:<4} {m['enter_exit_f1']:9.3f} {m['walk_stop_f1']:6.3f} "
               f"{m['state_acc']:6.3f} {m['ap']:5.3f} {m['ms_per_frame']:8.2f}", flush=True)
     if len(rows) > 1:
-        mean = {k: float(np.mean([r[k] for r in rows])) for k in ("mota", "enter_exit_f1", "state_acc", "ap")}
-        print(f"mean MOTA {mean['mota']:.3f}  enter/exit F1 {mean['enter_exit_f1']:.3f}  "
+        mean = {k: float(np.mean([r[k] for r in rows])) for k in ("mota_obs", "mota", "enter_exit_f1", "state_acc", "ap")}
+        print(f"mean MOTA (observable) {mean['mota_obs']:.3f}  MOTA (all truth) {mean['mota']:.3f}  enter/exit F1 {mean['enter_exit_f1']:.3f}  "
               f"state accuracy {mean['state_acc']:.3f}  AP {mean['ap']:.3f}")
     return 0
 

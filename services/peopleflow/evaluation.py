@@ -36,6 +36,7 @@ class Obj:
     y: float
     state: str = ""
     score: float = 1.0
+    care: bool = True  # truth only: False = "don't care" (e.g. out of every sensor's view)
 
 
 Frames = dict[float, list[Obj]]
@@ -239,8 +240,14 @@ def clear_mot(truth: Frames, hyp: Frames, threshold: float = 0.5, time_tol_ms: f
                 if c[a, b] < 1e6:
                     pairs[free_g[a]] = free_h[b]
         cur: dict[int, int] = {}
-        for gk, hk in pairs.items():
+        ignored = 0
+        for gk, hk in list(pairs.items()):
             g, h = gts[gk], hs[hk]
+            if not g.care:  # a hypothesis on a don't-care object is neither a match nor a false positive
+                ignored += 1
+                del pairs[gk]
+                cur[g.id] = h.id
+                continue
             cur[g.id] = h.id
             if g.id in last_match and last_match[g.id] != h.id:
                 res.id_switches += 1
@@ -250,15 +257,19 @@ def clear_mot(truth: Frames, hyp: Frames, threshold: float = 0.5, time_tol_ms: f
                 res.state_total += 1
                 res.state_agree += int(g.state == h.state)
         for g in gts:
+            if not g.care:
+                continue
             present_frames[g.id] += 1
             tracked = g.id in cur
             tracked_frames[g.id] += int(tracked)
             if was_tracked.get(g.id) and not tracked:
                 res.fragments += 1
             was_tracked[g.id] = tracked
+        care = sum(1 for g in gts if g.care)
+        res.gt -= len(gts) - care
         res.matches += len(pairs)
-        res.misses += len(gts) - len(pairs)
-        res.false_positives += len(hs) - len(pairs)
+        res.misses += care - len(pairs)
+        res.false_positives += len(hs) - len(pairs) - ignored
         prev = cur
     res.truth_ids = len(present_frames)
     res.hyp_ids = len(hyp_ids)

@@ -99,6 +99,58 @@ class OdomBuffer:
 
 
 @dataclass
+class FreeSpace:
+    """What one scan saw as empty: per angular bin, the nearest return (inf = none).
+
+    Lets the tracker tell an occluded person (something nearer on that bearing: keep
+    coasting) from one who is gone (the beams pass through where they should be).
+    """
+
+    x: float
+    y: float
+    yaw: float  # sensor pose in the site frame
+    angle_min: float
+    angle_increment: float  # of the bins
+    ranges: np.ndarray  # (B,) float32 metres, inf where no return
+
+    @classmethod
+    def from_scan(cls, ranges: np.ndarray, angle_min: float, angle_increment: float, pose: tuple[float, float, float], bin_rad: float = math.radians(1.0)) -> FreeSpace:
+        r = np.asarray(ranges, dtype=np.float32)
+        r = np.where(np.isfinite(r) & (r > 0), r, np.inf).astype(np.float32)
+        k = max(1, int(round(bin_rad / abs(angle_increment)))) if angle_increment else 1
+        n = (len(r) // k) * k
+        rb = r[:n].reshape(-1, k).min(axis=1) if n else r
+        if n < len(r):
+            rb = np.concatenate([rb, [r[n:].min()]])
+        return cls(pose[0], pose[1], pose[2], angle_min, angle_increment * k, rb.astype(np.float32))
+
+    def sees_through(self, xy: np.ndarray, margin_m: float = 0.3, max_range_m: float = 10.0) -> np.ndarray:
+        """True where the scan's beams pass beyond the points (nothing there, nothing in front)."""
+        loc = inverse_pose(xy, self.x, self.y, self.yaw)
+        r = np.hypot(loc[:, 0], loc[:, 1])
+        a = np.arctan2(loc[:, 1], loc[:, 0])
+        i = np.floor((a - self.angle_min) / self.angle_increment).astype(np.int64)
+        inside = (i >= 0) & (i < len(self.ranges)) & (r <= max_range_m)
+        out = np.zeros(len(xy), dtype=bool)
+        if inside.any():
+            ii = i[inside]
+            lo = np.clip(ii - 1, 0, len(self.ranges) - 1)
+            hi = np.clip(ii + 1, 0, len(self.ranges) - 1)
+            beyond = np.minimum(np.minimum(self.ranges[lo], self.ranges[ii]), self.ranges[hi])
+            out[inside] = beyond > r[inside] + margin_m
+        return out
+
+
+def visible(free: list[FreeSpace], xy: np.ndarray, margin_m: float = 0.3, max_range_m: float = 10.0) -> np.ndarray:
+    """True where at least one sensor's last scan passes beyond the points."""
+    p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    out = np.zeros(len(p), dtype=bool)
+    for f in free:
+        out |= f.sees_through(p, margin_m, max_range_m)
+    return out
+
+
+@dataclass
 class SensorPoints:
     """One scan's detected points, already in the site frame, on the reference clock."""
 
@@ -107,6 +159,7 @@ class SensorPoints:
     seq: int
     points: np.ndarray  # (N, 2) site frame
     scores: np.ndarray  # (N,)
+    free: FreeSpace | None = None
 
 
 @dataclass
@@ -120,6 +173,7 @@ class FusedFrame:
     sensors: tuple[str, ...]
     scan_seqs: dict[str, int]  # the scan of each sensor that went into the frame
     acks: dict[str, int] = field(default_factory=dict)  # per sensor: scans up to this seq are done with
+    free: list[FreeSpace] = field(default_factory=list)  # free space of the scans used
 
 
 @dataclass
@@ -206,6 +260,7 @@ class Fuser:
         pts, scs, sof = [], [], []
         used: dict[str, int] = {}
         acks: dict[str, int] = {}
+        free: list[FreeSpace] = []
         for k, s in enumerate(self.sensors):
             q = self.scans[s]
             best = None
@@ -220,6 +275,8 @@ class Fuser:
             if best is None:
                 continue
             used[s] = best.seq
+            if best.free is not None:
+                free.append(best.free)
             p = best.points
             if len(p) and motion is not None and self.p.compensate and best.t_ns != pf.t_ns:
                 p = compensate(p, (pf.t_ns - best.t_ns) * 1e-9, motion[0], motion[1], self.p.compensate_radius_m)
@@ -232,7 +289,7 @@ class Fuser:
             points, scores, sensor_of = np.concatenate(pts), np.concatenate(scs), np.concatenate(sof)
         else:
             points, scores, sensor_of = np.zeros((0, 2)), np.zeros(0, np.float32), np.zeros(0, np.int32)
-        return FusedFrame(self.frames - 1, pf.t_ns, pf.seq, points, scores, sensor_of, self.sensors, used, acks)
+        return FusedFrame(self.frames - 1, pf.t_ns, pf.seq, points, scores, sensor_of, self.sensors, used, acks, free)
 
     def _prune(self) -> None:
         # keep what a pending frame may still need, and keep_ms of history at least

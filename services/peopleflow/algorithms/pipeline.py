@@ -25,7 +25,18 @@ import numpy as np
 
 from .detectors import Detection, Detector, make_detector
 from .events import Event, EventDetector, EventParams
-from .fusion import FusedFrame, Fuser, FusionParams, OdomBuffer, SensorPoints, apply_pose, compose, inverse_pose
+from .fusion import (
+    FreeSpace,
+    FusedFrame,
+    Fuser,
+    FusionParams,
+    OdomBuffer,
+    SensorPoints,
+    apply_pose,
+    compose,
+    inverse_pose,
+    visible,
+)
 from .params import from_dict
 from .people import ClusterParams, Person, cluster_legs, group_legs
 from .tracker import Tracker, TrackerParams, TrackOut
@@ -117,7 +128,8 @@ class SensorStage:
         if pose is None:  # a mobile sensor before its first odometry: nowhere to put the points
             return SensorPoints(self.id, t, seq, np.zeros((0, 2)), np.zeros(0, np.float32)), det
         pts = apply_pose(det.points, *pose) if len(det) else np.zeros((0, 2))
-        return SensorPoints(self.id, t, seq, pts, det.scores), det
+        free = FreeSpace.from_scan(ranges, angle_min, angle_increment, pose) if det.ready else None
+        return SensorPoints(self.id, t, seq, pts, det.scores, free), det
 
 
 def people_of_frame(frame: FusedFrame, cp: ClusterParams) -> list[Person]:
@@ -137,6 +149,7 @@ class TrackRow:
     state: str
     sx: float = math.nan
     sy: float = math.nan
+    coasting: bool = False
 
 
 @dataclass
@@ -207,17 +220,18 @@ class Chain:
     def _run(self, frames: list[FusedFrame]) -> None:
         for fr in frames:
             people = people_of_frame(fr, self.p.clustering)
-            t_ms = fr.t_ns / 1e6
+            t_ms = fr.t_ns / 1_000_000
             ref_pose = self.stages[self.reference].pose_at(fr.t_ns) if self.stages[self.reference].mobile else None
             for d in people:
                 self.detections.append(DetectionRow(t_ms, d.x, d.y, d.score))
-            out, ended = self.tracker.step(fr.t_ns, people)
+            free = fr.free
+            out, ended = self.tracker.step(fr.t_ns, people, (lambda xy, free=free: visible(free, xy)) if free else None)
             self._last = out
             for tr in out:
                 sx = sy = math.nan
                 if ref_pose is not None:
                     sx, sy = inverse_pose(np.array([[tr.x, tr.y]]), *ref_pose)[0]
-                self.tracks.append(TrackRow(t_ms, tr.id, tr.x, tr.y, tr.vx, tr.vy, tr.heading, tr.state, sx, sy))
+                self.tracks.append(TrackRow(t_ms, tr.id, tr.x, tr.y, tr.vx, tr.vy, tr.heading, tr.state, sx, sy, tr.coasting))
             self.events.extend(self.events_det.frame(fr.t_ns, out, ended, fr.frame))
             self.frames += 1
 
@@ -250,7 +264,7 @@ def write_csvs(chain: Chain, out_dir: str | Path) -> None:
     with open(d / "events.csv", "w", encoding="utf-8") as f:
         f.write("t_ms,track_id,event,x_m,y_m,angle_rad,portal\n")
         for e in sorted(chain.events, key=lambda e: (e.t_ns, e.track_id)):
-            f.write(f"{_ms(e.t_ns / 1e6)},{e.track_id},{e.event},{e.x:.3f},{e.y:.3f},{e.angle:.4f},{e.portal}\n")
+            f.write(f"{_ms(e.t_ns / 1_000_000)},{e.track_id},{e.event},{e.x:.3f},{e.y:.3f},{e.angle:.4f},{e.portal}\n")
     with open(d / "detections.csv", "w", encoding="utf-8") as f:
         f.write("t_ms,x_m,y_m,score\n")
         for r in chain.detections:

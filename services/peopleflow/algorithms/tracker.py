@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -45,11 +46,11 @@ class TrackerParams:
     gate_growth_mps: float = 1.0
     max_gate_m: float = 1.8
     recent_s: float = 0.25  # tracks seen this recently take part in the first stage
-    confirm_hits: int = 4
-    confirm_age_s: float = 0.3
+    confirm_hits: int = 3
+    confirm_age_s: float = 0.1
     tentative_unseen_s: float = 0.3
     delete_unseen_s: float = 2.5
-    report_unseen_s: float = 1.5  # confirmed tracks unseen longer than this are not reported
+    report_unseen_s: float = 0.3  # confirmed tracks unseen longer are not reported (still kept for gap closing)
     coast_decay_s: float = 2.0
     birth_min_score: float = 0.3
     birth_clearance_m: float = 0.60  # no birth this close to an existing track
@@ -64,6 +65,8 @@ class TrackerParams:
     speed_window_s: float = 0.8
     heading_smooth: float = 0.3  # weight of a new heading measurement
     regroup: bool = True
+    absent_report_s: float = 0.15  # a track unseen where the sensors see through is not reported after this
+    absent_delete_s: float = 0.6  # ... and deleted after this
 
 
 @dataclass
@@ -109,6 +112,7 @@ class _Track:
     hist: deque = field(default_factory=lambda: deque(maxlen=64))
     near_since: float | None = None  # merge bookkeeping
     seen_now: bool = False
+    absent: float = 0.0  # time unseen while its place was in plain view (not occluded)
 
     def unseen(self, t: float) -> float:
         return t - self.last_t
@@ -236,8 +240,13 @@ class Tracker:
         rows, cols = linear_sum_assignment(c)
         return [(int(r), det_idx[int(k)]) for r, k in zip(rows, cols, strict=True) if c[r, k] < BIG]
 
-    def step(self, t_ns: int, people: list[Person]) -> tuple[list[TrackOut], list[TrackOut]]:
-        """Advance to a frame; returns (reported confirmed tracks, tracks deleted now)."""
+    def step(self, t_ns: int, people: list[Person], visible: Callable[[np.ndarray], np.ndarray] | None = None) -> tuple[list[TrackOut], list[TrackOut]]:
+        """Advance to a frame; returns (reported confirmed tracks, tracks deleted now).
+
+        visible: optional test of predicted positions (N, 2) -> (N,) bool, True where the
+        sensors see through that place (fusion.visible); a track unseen there is gone, not
+        occluded, and stops being reported at once; without it every unseen track coasts.
+        """
         p = self.p
         t = self._sec(t_ns)
         dt = 0.0 if self.t is None else t - self.t
@@ -296,17 +305,26 @@ class Tracker:
                 if not tr.heading_known and math.hypot(tr.x[2], tr.x[3]) > 0.1:
                     tr.heading, tr.heading_known = math.atan2(tr.x[3], tr.x[2]), True
         self._merge(t)
+        unseen = [tr for tr in self.tracks if not tr.seen_now]
+        if visible is not None and unseen:
+            vis = visible(np.array([tr.x[:2] for tr in unseen]))
+            for tr, v in zip(unseen, vis, strict=True):
+                if v:
+                    tr.absent += dt
         ended: list[TrackOut] = []
         keep = []
         for tr in self.tracks:
             limit = p.delete_unseen_s if tr.confirmed else p.tentative_unseen_s
-            if tr.unseen(t) > limit:
+            if tr.unseen(t) > limit or tr.absent > p.absent_delete_s:
                 if tr.confirmed:
                     ended.append(self._out(tr, t))
                 continue
             keep.append(tr)
         self.tracks = keep
-        out = [self._out(tr, t) for tr in self.tracks if tr.confirmed and tr.unseen(t) <= p.report_unseen_s]
+        out = [
+            self._out(tr, t) for tr in self.tracks
+            if tr.confirmed and tr.unseen(t) <= p.report_unseen_s and tr.absent <= p.absent_report_s
+        ]
         return out, ended
 
     def _hit(self, tr: _Track, d: Person, t: float) -> None:
@@ -317,6 +335,7 @@ class Tracker:
         tr.legs = list(d.legs)
         tr.hist.append((t, d.x, d.y))
         tr.seen_now = True
+        tr.absent = 0.0
 
     def _merge(self, t: float) -> None:
         """Two confirmed tracks on one person: keep the older (smaller id), drop the younger."""
