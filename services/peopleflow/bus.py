@@ -141,10 +141,14 @@ class Subscription:
     counted in `bad` and reported through `on_bad`, never raised.
     """
 
-    def __init__(self, session: zenoh.Session, key: str, loop: asyncio.AbstractEventLoop):
+    def __init__(self, session: zenoh.Session, key: str, loop: asyncio.AbstractEventLoop,
+                 max_pending: int | None = None):
         self.key = key
         self._loop = loop
-        self._buf: deque[tuple[str, bytes]] = deque()
+        # Live paths bound the backlog and drop the oldest samples (counted in `dropped`);
+        # replay paths leave it unbounded: their producers are held back by flow control.
+        self._buf: deque[tuple[str, bytes]] = deque(maxlen=max_pending)
+        self.dropped = 0
         self._event = asyncio.Event()
         self._pending = False
         self._closed = False
@@ -153,6 +157,8 @@ class Subscription:
         self._sub = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:  # zenoh thread
+        if self._buf.maxlen is not None and len(self._buf) == self._buf.maxlen:
+            self.dropped += 1
         self._buf.append((str(sample.key_expr), sample.payload.to_bytes()))
         if not self._pending:
             self._pending = True
@@ -265,9 +271,10 @@ class Bus:
         pub = self.session.declare_publisher(key, express=express, **qos)
         return Publisher(key, pub, check)
 
-    def subscribe(self, key: str) -> Subscription:
+    def subscribe(self, key: str, max_pending: int | None = None) -> Subscription:
+        """Subscribe to a key expression; `max_pending` bounds the backlog of a live path (oldest dropped)."""
         assert self.session is not None and self._loop is not None
-        sub = Subscription(self.session, key, self._loop)
+        sub = Subscription(self.session, key, self._loop, max_pending)
         self._subs.append(sub)
         return sub
 

@@ -190,6 +190,8 @@ class Supervisor:
                 delay = RESTART_BACKOFF_S[min(child.restarts, len(RESTART_BACKOFF_S) - 1)]
                 print(f"peopleflow run: service {child.name} exited with status {code}; restarting in {delay:g} s", file=sys.stderr)
                 child.restarts += 1
+                if "--resume" not in child.argv:
+                    child.argv.append("--resume")  # a restarted service continues its outputs
                 child.proc = None
                 child.next_start = time.time() + delay
             if finite and recorder.finished:

@@ -33,13 +33,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--t0-ns", type=int, help="replay clock origin on the reference clock (set by run)")
     p.add_argument("--start-at", type=float, help="wall time (epoch s) at which t0 is replayed (set by run)")
+    p.add_argument("--resume", action="store_true", help="restarted after a crash: continue the outputs (set by run)")
     p.add_argument("--graph", choices=graph.MODES, default="full", help="the graph this service is part of (set by run)")
     p.add_argument("--time-offset-ms", type=float, default=0.0, help="this sensor's clock offset, for replay pacing")
 
 
 def main(args: argparse.Namespace) -> int:
     site = load_site(args.site)
-    extra = {"t0_ns": args.t0_ns, "start_at": args.start_at, "time_offset_ms": args.time_offset_ms}
+    extra = {"t0_ns": args.t0_ns, "start_at": args.start_at, "time_offset_ms": args.time_offset_ms,
+             "resume": args.resume}
     options = ServiceOptions(out_dir=args.out, fast=args.fast, speed=args.speed, duration=args.duration,
                              graph=args.graph, extra=extra)
     if args.name in STAGE_MODULES:
