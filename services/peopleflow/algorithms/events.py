@@ -9,7 +9,8 @@
 
 `EventDetector.frame(t_ns, tracks, ended)` takes what the tracker reports each frame
 (anything with the TrackOut fields: id, x, y, heading, state, first_ns/x/y,
-last_ns/x/y) and returns the events of that frame in time order.
+last_ns/x/y; `ended` may also hold ids of tracks reported before) and returns the
+events of that frame in time order.
 """
 
 from __future__ import annotations
@@ -107,6 +108,10 @@ class EventDetector:
                 self.state[tid] = tr.state
                 out.append(Event(int(t_ns), tid, tr.state, tr.x, tr.y, tr.heading, "", frame))
         for tr in ended:
+            if isinstance(tr, int | np.integer):  # an id: its last reported state stands for it
+                if int(tr) not in self.last:
+                    continue
+                tr = self.last[int(tr)]
             out.extend(self._end(tr, frame))
         out.sort(key=lambda e: e.t_ns)
         return out

@@ -112,9 +112,10 @@ class FreeSpace:
     angle_min: float
     angle_increment: float  # of the bins
     ranges: np.ndarray  # (B,) float32 metres, inf where no return
+    sensor: str = ""
 
     @classmethod
-    def from_scan(cls, ranges: np.ndarray, angle_min: float, angle_increment: float, pose: tuple[float, float, float], bin_rad: float = math.radians(1.0)) -> FreeSpace:
+    def from_scan(cls, ranges: np.ndarray, angle_min: float, angle_increment: float, pose: tuple[float, float, float], bin_rad: float = math.radians(1.0), sensor: str = "") -> FreeSpace:
         r = np.asarray(ranges, dtype=np.float32)
         r = np.where(np.isfinite(r) & (r > 0), r, np.inf).astype(np.float32)
         k = max(1, int(round(bin_rad / abs(angle_increment)))) if angle_increment else 1
@@ -122,7 +123,7 @@ class FreeSpace:
         rb = r[:n].reshape(-1, k).min(axis=1) if n else r
         if n < len(r):
             rb = np.concatenate([rb, [r[n:].min()]])
-        return cls(pose[0], pose[1], pose[2], angle_min, angle_increment * k, rb.astype(np.float32))
+        return cls(pose[0], pose[1], pose[2], angle_min, angle_increment * k, rb.astype(np.float32), sensor)
 
     def sees_through(self, xy: np.ndarray, margin_m: float = 0.3, max_range_m: float = 10.0) -> np.ndarray:
         """True where the scan's beams pass beyond the points (nothing there, nothing in front)."""

@@ -128,7 +128,7 @@ class SensorStage:
         if pose is None:  # a mobile sensor before its first odometry: nowhere to put the points
             return SensorPoints(self.id, t, seq, np.zeros((0, 2)), np.zeros(0, np.float32)), det
         pts = apply_pose(det.points, *pose) if len(det) else np.zeros((0, 2))
-        free = FreeSpace.from_scan(ranges, angle_min, angle_increment, pose) if det.ready else None
+        free = FreeSpace.from_scan(ranges, angle_min, angle_increment, pose, sensor=self.id) if det.ready else None
         return SensorPoints(self.id, t, seq, pts, det.scores, free), det
 
 

@@ -1,0 +1,257 @@
+"""Fusion service: every sensor's scans -> foreground per sensor -> fused people detections.
+
+Subscribes to each sensor's scan (and odom) key, to the calibration key (time-sync
+service) and to the end markers; publishes a `foreground` message per scan
+(pf/<site>/sensor/<id>/foreground) and a `detections` message per fused frame (one per
+reference scan, stamped with it on the reference clock) with the people found by the
+two mean-shift levels. At start it loads the site's calibration file when it exists
+(else poses from the site file, offsets 0) and the background models `peopleflow
+calibrate` saved beside it; a fixed sensor without a saved model learns one from its
+first scans.
+
+--fast (flow.md): scans are acknowledged once the frames that needed them are out
+(a frame at t needs every live sensor's data past t: Fuser watermarks); after every
+sensor's end marker the held frames are flushed, `end(detections)` is published and
+the service exits when tracking and the recorder have drained it. Live: a frame waits
+at most [fusion] max_wait_ms for slow sensors; a silent sensor is not waited for.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Any
+
+import numpy as np
+
+from .. import graph, messages
+from ..algorithms.detectors import make_detector
+from ..algorithms.fusion import FusedFrame, Fuser, inverse_pose
+from ..algorithms.pipeline import Params, SensorCal, SensorStage, people_of_frame
+from .base import ServiceContext
+
+TICK_S = 0.01  # live: how often held frames are re-checked against the max wait
+TRACKS_FRESH_NS = 300_000_000  # tracks older than this are not used for motion compensation
+
+
+def load_calibration(ctx: ServiceContext) -> tuple[dict[str, SensorCal], dict[str, Any]]:
+    """Calibration and saved background models, when the site has them."""
+    site = ctx.site
+    cal: dict[str, SensorCal] = {}
+    backgrounds: dict[str, Any] = {}
+    path = site.calibration_file
+    if path is None or not path.exists():
+        return cal, backgrounds
+    from ..io.calibration_file import (
+        CalibrationFileError,
+        background_dir,
+        load_background,
+        read_calibration,
+    )
+
+    try:
+        c = read_calibration(path)
+        for sid, s in c.sensors.items():
+            cal[sid] = SensorCal(s.x, s.y, s.yaw, s.time_offset_ms)
+    except CalibrationFileError as e:
+        ctx.report(f"fusion: {e}; using the site file's poses")
+    folder = background_dir(path)
+    for s in site.sensors:
+        f = folder / f"{s.id}.npz"
+        if f.exists():
+            try:
+                backgrounds[s.id], _ = load_background(f)
+            except CalibrationFileError as e:
+                ctx.report(f"fusion: {e}; learning {s.id}'s background from its first scans")
+    return cal, backgrounds
+
+
+def make_stages(ctx: ServiceContext, params: Params) -> dict[str, SensorStage]:
+    cal, backgrounds = load_calibration(ctx)
+    stages = {}
+    for s in ctx.site.sensors:
+        c = cal.get(s.id)
+        if c is None:
+            c = SensorCal(s.pose.x, s.pose.y, s.pose.yaw, 0.0) if s.pose else SensorCal()
+            if s.pose is None:
+                ctx.report(f"fusion: sensor {s.id!r} has no pose in the site file and no calibration; placed at the origin")
+        det = make_detector(s.detector, params.fusion_table, backgrounds.get(s.id), s.range_max)
+        stages[s.id] = SensorStage(s.id, det, c, s.mobile)
+    return stages
+
+
+def detections_message(seq: int, fr: FusedFrame, people: list, ref_pose: tuple[float, float, float] | None) -> dict:
+    dets = []
+    for p in people:
+        d: dict[str, Any] = {"x": p.x, "y": p.y, "score": p.score, "legs": [[float(a), float(b)] for a, b in p.legs],
+                             "sensors": sorted(p.sensors)}
+        if ref_pose is not None:
+            sx, sy = inverse_pose(np.array([[p.x, p.y]]), *ref_pose)[0]
+            d["sx"], d["sy"] = float(sx), float(sy)
+        dets.append(d)
+    fields: dict[str, Any] = dict(frame=fr.frame, scan_seqs=dict(fr.scan_seqs), detections=dets,
+                                  points=messages.points_bytes(fr.points))
+    if fr.free:
+        fields["free"] = [dict(sensor=f.sensor, x=f.x, y=f.y, yaw=f.yaw, angle_min=f.angle_min,
+                               angle_increment=f.angle_increment, bins=len(f.ranges)) for f in fr.free]
+        fields["free_ranges"] = messages.f32_bytes(np.concatenate([f.ranges for f in fr.free]))
+    if ref_pose is not None:
+        fields["ref_pose"] = [float(v) for v in ref_pose]
+    return messages.make("detections", "fusion", seq, fr.t_ns, **fields)
+
+
+async def main(ctx: ServiceContext) -> int:
+    site = ctx.site
+    params = Params.from_site(site)
+    stages = make_stages(ctx, params)
+    ref = site.reference.id
+    fuser = Fuser(ref, list(stages), params.fusion)
+    fast = ctx.options.fast
+    queue: asyncio.Queue = asyncio.Queue()
+
+    subs = []
+    for s in site.sensors:
+        subs.append(("scan", s.id, ctx.bus.subscribe(ctx.keys.scan(s.id))))
+        if s.mobile:
+            subs.append(("odom", s.id, ctx.bus.subscribe(ctx.keys.odom(s.id))))
+    subs.append(("calibration", "", ctx.bus.subscribe(ctx.keys.calibration)))
+    subs.append(("end", "", ctx.bus.subscribe(ctx.keys.end("*"))))
+    subs.append(("tracks", "", ctx.bus.subscribe(ctx.keys.tracks)))
+    fg_pub = {s.id: ctx.bus.publisher(ctx.keys.foreground(s.id), reliable=fast, check=False) for s in site.sensors}
+    det_pub = ctx.bus.publisher(ctx.keys.detections, reliable=True, check=False)
+    gate = ctx.gate(graph.DETECTIONS)
+
+    async def pump(what: str, sensor: str, sub) -> None:
+        async for batch in sub.batches():
+            await queue.put((what, sensor, batch))
+
+    pumps = [asyncio.ensure_future(pump(w, s, sub)) for w, s, sub in subs]
+    ctx.announce()
+    missing = await ctx.bus.wait_for_services(graph.consumers(site, graph.DETECTIONS, ctx.options.graph), 60.0)
+    if missing:
+        ctx.report(f"fusion: consumers not up after 60 s: {', '.join(sorted(missing))}; publishing anyway")
+
+    seq = 0
+    fg_seq = {s.id: 0 for s in site.sensors}
+    fuser_end_pending: dict[str, int] = {}  # sensors whose end marker overtook their last scans
+    motion: tuple[int, np.ndarray, np.ndarray] | None = None  # stamp, positions, velocities
+    last_scan_seq: dict[str, int] = {}
+    last_odom_seq: dict[str, int] = {}
+    ctx.counters.update(frames=0, scans=0, bad=0, late=0)
+
+    async def emit(frames: list[FusedFrame]) -> None:
+        nonlocal seq
+        for fr in frames:
+            people = people_of_frame(fr, params.clustering)
+            st = stages[ref]
+            ref_pose = st.pose_at(fr.t_ns) if st.mobile else None
+            await gate.room(seq)
+            det_pub.put_bytes(messages.encode(detections_message(seq, fr, people, ref_pose), check=False))
+            seq += 1
+            for sid, a in fr.acks.items():
+                ctx.consumed(graph.scan_stream(sid), a)
+        ctx.counters["frames"] = seq
+
+    def motion_for_poll() -> tuple[np.ndarray, np.ndarray] | None:
+        if motion is None or not fuser.pending:
+            return None
+        if abs(fuser.pending[0].t_ns - motion[0]) > TRACKS_FRESH_NS:
+            return None
+        return motion[1], motion[2]
+
+    def wall() -> float | None:
+        return None if fast else time.monotonic()
+
+    async def ticker() -> None:
+        while True:
+            await asyncio.sleep(TICK_S)
+            await queue.put(("tick", "", []))
+
+    tick_task = None if fast else asyncio.ensure_future(ticker())
+    stop_task = asyncio.ensure_future(ctx.stopping.wait())
+    try:
+        while True:
+            get = asyncio.ensure_future(queue.get())
+            done, _ = await asyncio.wait([get, stop_task], return_when=asyncio.FIRST_COMPLETED)
+            if get not in done:
+                get.cancel()
+                break
+            what, sensor, batch = get.result()
+            for _key, payload in batch:
+                try:
+                    msg = messages.decode(payload, check=False)
+                except messages.MessageError as e:
+                    ctx.count("bad")
+                    ctx.report(f"fusion: bad message on {_key}: {e}")
+                    continue
+                if what == "scan":
+                    try:
+                        ranges = messages.f32_array(msg["ranges"])
+                        st = stages[sensor]
+                        sp, det = st.process(int(msg["stamp_ns"]), ranges, float(msg["angle_min"]),
+                                             float(msg["angle_increment"]), int(msg["seq"]))
+                    except (KeyError, TypeError, ValueError) as e:
+                        ctx.count("bad")
+                        ctx.report(f"fusion: {sensor} scan {msg.get('seq')}: {e}")
+                        continue
+                    fg = messages.make(
+                        "foreground", "fusion", fg_seq[sensor], int(msg["stamp_ns"]), sensor=sensor,
+                        scan_seq=int(msg["seq"]), detector=st.detector.name,
+                        points=messages.points_bytes(det.points), beams=messages.i32_bytes(det.beams),
+                        scores=messages.f32_bytes(det.scores),
+                    )
+                    fg_seq[sensor] += 1
+                    fg_pub[sensor].put_bytes(messages.encode(fg, check=False))
+                    if sp is not None:
+                        fuser.add(sp, wall())
+                    last_scan_seq[sensor] = int(msg["seq"])
+                    ctx.count("scans")
+                elif what == "odom":
+                    st = stages[sensor]
+                    if st.odom is not None:
+                        st.odom.add(st.t_ref(int(msg["stamp_ns"])), float(msg["x"]), float(msg["y"]), float(msg["yaw"]))
+                    last_odom_seq[sensor] = int(msg["seq"])
+                    ctx.consumed(graph.odom_stream(sensor), int(msg["seq"]))
+                elif what == "calibration" and msg.get("kind") == "calibration":
+                    for sid, c in msg.get("sensors", {}).items():
+                        if sid in stages:
+                            stages[sid].cal = SensorCal(float(c["x"]), float(c["y"]), float(c["yaw"]),
+                                                        float(c.get("time_offset_ms", 0.0)))
+                elif what == "tracks" and msg.get("kind") == "tracks":
+                    trs = msg.get("tracks", [])
+                    motion = (int(msg["stamp_ns"]), np.array([[t["x"], t["y"]] for t in trs]).reshape(-1, 2),
+                              np.array([[t["vx"], t["vy"]] for t in trs]).reshape(-1, 2))
+                elif what == "end" and msg.get("kind") == "end":
+                    src, stream = msg.get("source"), msg.get("stream", "")
+                    if src in stages and stream == graph.scan_stream(src):
+                        if int(msg.get("last_seq", -1)) > last_scan_seq.get(src, -1):
+                            # the end overtook scans still in flight: note it, end once they are in
+                            fuser_end_pending[src] = int(msg["last_seq"])
+                        else:
+                            fuser.end(src)
+            for src, last in list(fuser_end_pending.items()):
+                if last_scan_seq.get(src, -1) >= last:
+                    fuser.end(src)
+                    del fuser_end_pending[src]
+            await emit(fuser.poll(wall(), motion_for_poll()))
+            ctx.counters["late"] = fuser.dropped_late
+            if fuser.all_ended and not fuser_end_pending:
+                break
+    finally:
+        for t in pumps:
+            t.cancel()
+        if tick_task is not None:
+            tick_task.cancel()
+        stop_task.cancel()
+    # end of input (or stop): what is still held goes out, then the end marker
+    await emit(fuser.poll(flush=True))
+    for sid, last in last_scan_seq.items():
+        ctx.consumed(graph.scan_stream(sid), last)
+    ctx.flush_acks()
+    if ctx.stopping.is_set() and not fuser.all_ended:
+        return 0
+    ctx.end(graph.DETECTIONS, seq - 1)
+    ctx.set_state("draining")
+    await gate.drained(seq - 1)
+    return 0
+
