@@ -186,10 +186,10 @@ def test_people_are_returns_in_front_of_the_background(hall_run):
         bg = lid.background
         for scan in res.scans[spec.id][::10]:
             r = scan.ranges.astype(np.float64)
-            fg = np.isfinite(r) & np.isfinite(bg) & (r < bg - 0.3)
+            fg = np.isfinite(r) & (bg < spec.range_max) & (r < bg - 0.3)
             seen += int(fg.sum())
             # Never behind the wall (noise is a few cm).
-            ok = np.isfinite(r) & np.isfinite(bg)
+            ok = np.isfinite(r) & (bg < spec.range_max)
             assert np.all(r[ok] < bg[ok] + 0.1)
     assert seen > 500
 

@@ -270,6 +270,15 @@ class Crowd:
         self.heading[:n] = np.where(moving, self.heading[:n] + dh * min(1.0, dt / 0.15), self.heading[:n])
         self._gait(dt, sp)
 
+    def _leader_index(self) -> np.ndarray:
+        """Row of each person's leader (-1: leads itself, or the leader has gone). Rows stay
+        in ascending id order (appended in order, removal keeps order): a binary search."""
+        n = self.n
+        pid = self.pid[:n]
+        leader = self.leader[:n]
+        j = np.minimum(np.searchsorted(pid, leader), n - 1)
+        return np.where((leader >= 0) & (pid[j] == leader), j, -1)
+
     def _step(self, dt: float, t: float, events: list[TruthEvent]) -> None:
         n = self.n
         if n == 0:
@@ -279,23 +288,21 @@ class Crowd:
         pid = self.pid[:n]
         leader = self.leader[:n]
         dwelling = self.dwell_until[:n] > t
-        slot_of = {int(p): i for i, p in enumerate(pid)}
-        lead_idx = np.array([slot_of.get(int(lp), -1) if lp >= 0 else -1 for lp in leader], dtype=np.int64)
+        lead_idx = self._leader_index()
 
         # Leaders: follow the route; drop followers whose leader has gone (they go alone).
         finished = np.zeros(n, dtype=bool)
-        for i in range(n):
-            if leader[i] >= 0 and lead_idx[i] < 0:
-                self.leader[i] = -1
-                exit_pt = self.routes[i][-1] if self.routes[i] else None
-                if exit_pt is None:
-                    # Walk to the leader's exit: the nearest portal spawn named like ours.
-                    p = next(p for p in self.sc.portals if p.name == self.exit_portal[i])
-                    self.routes[i] = [(*p.spawn, 0.0)]
-                self.goal[i] = self.routes[i][0][:2]
-                self.goal_since[i] = t
+        for i in np.flatnonzero((leader >= 0) & (lead_idx < 0)):
+            self.leader[i] = -1
+            exit_pt = self.routes[i][-1] if self.routes[i] else None
+            if exit_pt is None:
+                # Walk to the leader's exit: the nearest portal spawn named like ours.
+                p = next(p for p in self.sc.portals if p.name == self.exit_portal[i])
+                self.routes[i] = [(*p.spawn, 0.0)]
+            self.goal[i] = self.routes[i][0][:2]
+            self.goal_since[i] = t
         leader = self.leader[:n]
-        lead_idx = np.array([slot_of.get(int(lp), -1) if lp >= 0 else -1 for lp in leader], dtype=np.int64)
+        lead_idx = self._leader_index()
         solo = lead_idx < 0
         to_goal = self.goal[:n] - pos
         dist = np.hypot(to_goal[:, 0], to_goal[:, 1])

@@ -122,52 +122,57 @@ class Lidar:
         # The static background never changes: cast it once.
         d_seg, _, cos_inc = ray_segments(s.x, s.y, self.world_angles, self.world.segments)
         d_cir, _ = ray_circles(s.x, s.y, self.world_angles, self.world.circles, self.world.radii)
-        self.background = np.minimum(d_seg, d_cir)
+        # Nothing hit: a large finite range (beyond any range_max), so that noise and
+        # differences never meet inf - inf.
+        self.background = np.minimum(np.minimum(d_seg, d_cir), 1e4)
         # Pillars are hit roughly head-on; only walls graze.
         self.cos_incidence = np.where(d_cir < d_seg, 1.0, cos_inc)
         self.grazing = self.cos_incidence < math.sin(math.radians(8.0))
-        self._z = np.zeros((0, s.beams))
-        self._u = np.zeros((0, s.beams))
+        self._noise = np.zeros((0, s.beams))
         self._block_i = 0
 
     def measure(self, centres: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ranges (float32 metres, NaN = no return) and, per beam, the index of the leg circle
         it hit (-1 = background or nothing), for leg circles at `centres` (K, 2)."""
         s = self.spec
-        n = s.beams
-        true = self.background
-        hit = np.full(n, -1, dtype=np.int64)
+        noise, drop, graze, u2 = self._random_rows()
+        bg = self.background
         if len(centres):
-            d_leg, idx = self._legs(centres, radii)
-            closer = d_leg < true
-            true = np.where(closer, d_leg, true)
-            hit = np.where(closer, idx, -1)
-        r = self._mixed(true) if s.mixed_pixel > 0 else true
-        z, u = self._random_rows()
-        if s.noise_m > 0:
-            r = r + z * s.noise_m
+            d_leg, own = self._legs(centres, radii)
+            closer = d_leg < bg
+            true = np.where(closer, d_leg, bg)
+            hit = np.where(closer, own, -1)
+            drop = drop | (graze & ~closer)  # only walls graze
         else:
-            r = r.copy()
-        # One uniform draw per beam serves both dropout kinds (disjoint intervals of it).
-        drop = u < s.dropout
-        if s.grazing_dropout > 0:
-            drop |= self.grazing & (hit < 0) & (u > 1.0 - s.grazing_dropout)
-        with np.errstate(invalid="ignore"):
-            drop |= ~(r >= s.range_min) | (r > s.range_max)  # NaN and inf included
+            true = bg
+            hit = np.full(s.beams, -1, dtype=np.int64)
+            drop = drop | graze
+        if s.mixed_pixel > 0:
+            true = self._mixed(true, u2)
+        r = true + noise
+        drop |= (r < s.range_min) | (r > s.range_max)
         r[drop] = np.nan
         hit[drop] = -1
         return r.astype(np.float32), hit
 
-    def _random_rows(self) -> tuple[np.ndarray, np.ndarray]:
-        """Standard normal and uniform numbers for one scan, drawn in blocks of 64 scans
-        (one generator call per block instead of several per scan)."""
-        if self._block_i >= len(self._z):
-            self._z = self.rng.standard_normal((64, self.spec.beams))
-            self._u = self.rng.random((64, self.spec.beams))
+    def _random_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per scan: range noise (m), random dropouts, grazing dropouts (if the beam meets the
+        wall) and uniforms for mixed pixels. Drawn and derived in blocks of 64 scans: one
+        generator call per block instead of several per scan."""
+        if self._block_i >= len(self._noise):
+            s = self.spec
+            shape = (64, s.beams)
+            self._noise = self.rng.standard_normal(shape) * s.noise_m
+            u = self.rng.random(shape)
+            # One uniform per beam serves both dropout kinds (disjoint intervals of it).
+            self._drop = u < s.dropout
+            self._graze = self.grazing[None, :] & (u > 1.0 - s.grazing_dropout) if s.grazing_dropout > 0 \
+                else np.zeros(shape, dtype=bool)
+            self._u2 = self.rng.random(shape)
             self._block_i = 0
         i = self._block_i
         self._block_i += 1
-        return self._z[i], self._u[i]
+        return self._noise[i], self._drop[i], self._graze[i], self._u2[i]
 
     def _legs(self, centres: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distance to the nearest leg circle per beam (inf = none) and that circle's index.
@@ -182,52 +187,42 @@ class Lidar:
         qy = centres[:, 1] - s.y
         rad = np.asarray(radii, dtype=np.float64)
         d2 = qx * qx + qy * qy
-        keep = np.flatnonzero((d2 > rad * rad) & (d2 < (s.range_max + 1.0) ** 2))
-        if not len(keep):
-            return dist, owner
-        qx, qy, rad, d2 = qx[keep], qy[keep], rad[keep], d2[keep]
-        bearing = np.arctan2(qy, qx) - s.yaw - s.angle_min
-        bearing = np.remainder(bearing, 2 * np.pi)  # 0 .. 2 pi from the first beam
+        c2 = d2 - rad * rad
+        # Bearing from the first beam, 0 .. 2 pi, and the circle's angular half-width.
+        bearing = np.remainder(np.arctan2(qy, qx) - (s.yaw + s.angle_min), 2 * np.pi)
         half = np.arcsin(np.minimum(1.0, rad / np.sqrt(d2)))
         inc = s.angle_increment
-        i0 = np.ceil((bearing - half) / inc).astype(np.int64)
-        i1 = np.floor((bearing + half) / inc).astype(np.int64)
-        i0 = np.maximum(i0, 0)
-        i1 = np.minimum(i1, n - 1)
-        cnt = np.maximum(i1 - i0 + 1, 0)
+        i0 = np.maximum(np.ceil((bearing - half) / inc), 0).astype(np.int64)
+        i1 = np.minimum(np.floor((bearing + half) / inc), n - 1).astype(np.int64)
+        # No beams for circles out of range or containing the sensor.
+        cnt = np.where((c2 > 0) & (d2 < (s.range_max + 1.0) ** 2), np.maximum(i1 - i0 + 1, 0), 0)
         total = int(cnt.sum())
         if total == 0:
             return dist, owner
-        circ = np.repeat(np.arange(len(keep)), cnt)
-        starts = np.cumsum(cnt) - cnt
-        beam = i0[circ] + (np.arange(total) - starts[circ])
+        circ = np.repeat(np.arange(len(cnt)), cnt)
+        beam = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt - i0, cnt)
         b = qx[circ] * self.cos[beam] + qy[circ] * self.sin[beam]
-        disc = b * b - (d2[circ] - rad[circ] ** 2)
-        ok = (disc >= 0.0) & (b > 0.0)
-        t = np.where(ok, b - np.sqrt(np.where(ok, disc, 0.0)), np.inf)
-        # Nearest circle per beam: sort by (beam, distance) and keep each beam's first.
-        order = np.lexsort((t, beam))
-        beam_s = beam[order]
-        first = np.ones(total, dtype=bool)
-        first[1:] = beam_s[1:] != beam_s[:-1]
-        sel = order[first]
-        dist[beam[sel]] = t[sel]
-        owner[beam[sel]] = np.where(np.isfinite(t[sel]), keep[circ[sel]], -1)
+        disc = b * b - c2[circ]
+        t = b - np.sqrt(np.maximum(disc, 0.0))
+        t[(disc < 0.0) | (b <= 0.0)] = np.inf
+        np.minimum.at(dist, beam, t)
+        win = np.isfinite(t) & (t == dist[beam])
+        owner[beam[win]] = circ[win]
         return dist, owner
 
-    def _mixed(self, r: np.ndarray) -> np.ndarray:
+    def _mixed(self, r: np.ndarray, u: np.ndarray) -> np.ndarray:
         """At a depth jump, the far-side beam sometimes returns a range in between."""
-        s = self.spec
+        p = self.spec.mixed_pixel
         a, b = r[:-1], r[1:]
-        with np.errstate(invalid="ignore"):
-            jump = np.flatnonzero(np.abs(a - b) > 0.15)  # NaN/inf compare False
-        cand = jump[self.rng.random(len(jump)) < s.mixed_pixel]
+        jump = np.flatnonzero(np.abs(a - b) > 0.15)
+        cand = jump[u[jump] < p]
         if not len(cand):
             return r
         out = r.copy()
-        far = np.where(a[cand] > b[cand], cand, cand + 1)
-        near = np.where(a[cand] > b[cand], cand + 1, cand)
-        f = self.rng.uniform(0.2, 0.8, len(cand))
+        ac, bc = a[cand], b[cand]
+        far = np.where(ac > bc, cand, cand + 1)
+        near = np.where(ac > bc, cand + 1, cand)
+        f = 0.2 + 0.6 * (u[cand] / p)  # u < p: u / p is uniform again
         out[far] = r[near] + f * (r[far] - r[near])
         return out
 

@@ -173,9 +173,9 @@ def iter_simulation(scenario: Scenario, duration_s: float, seed: int = 0,
         spec = lid.spec
         scan = Scan(stamp_ns=lid.stamp_ns(t), angle_min=spec.angle_min, angle_increment=spec.angle_increment,
                     ranges=ranges, range_max=float(spec.range_max), range_min=float(spec.range_min), line=written[k])
-        seen = hits[hits > 0]
-        ids, counts = np.unique(seen, return_counts=True)
-        latest_hits[k] = dict(zip(ids.tolist(), counts.tolist(), strict=True))
+        # Returns per person: a leg circle's index // 2 is its owner's row in the crowd.
+        per_row = np.bincount(hit[hit >= 0] // 2, minlength=len(owner) // 2)
+        latest_hits[k] = dict(zip(owner[::2].tolist(), per_row.tolist(), strict=True))
         truth = None
         if spec.id == ref_id:
             truth = crowd.snapshot()
