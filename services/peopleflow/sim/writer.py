@@ -23,6 +23,8 @@ Both return the site file's path. Layout of `out_dir`:
                               (plus drift_ppm and rate_hz per sensor)
     truth/legs.csv            t_ms,track_id,leg,x_m,y_m (leg 0 = left, 1 = right)
     truth/map.json            the static map: segments, circles, radii
+    truth/scenario.json       what produced the files: scenario parameters, sensor models
+                              and imperfections, portals, duration, seed
 
 `TS` is epoch milliseconds (`ts_form="epoch"`) or an ISO-8601 UTC date-time with
 milliseconds (`"iso"`; a space instead of the `T` in the SICK CSV, as its tool writes). Truth
@@ -32,6 +34,7 @@ scan's own stamp, event rows the true time.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Callable, Iterable
@@ -186,6 +189,19 @@ def _map_json(world: World) -> dict:
             "radii": world.radii.tolist()}
 
 
+def _meta(sc: Scenario, duration_s: float, seed: int, ts_form: str, log_form: str) -> dict:
+    """What produced these files, to reproduce or describe them."""
+    return {
+        "scenario": sc.name, "duration_s": duration_s, "seed": seed, "ts_form": ts_form, "log_form": log_form,
+        "start_epoch_ms": sc.start_epoch_ms, "arrivals_per_min": sc.arrivals_per_min, "group_prob": sc.group_prob,
+        "stop_prob": sc.stop_prob, "stop_s": list(sc.stop_s), "walk_speed": list(sc.walk_speed),
+        "via_prob": sc.via_prob, "warmup_s": sc.warmup_s,
+        "sensors": [dataclasses.asdict(s) for s in sc.sensors],
+        "portals": [{"name": p.name, "polygon": [list(v) for v in p.polygon], "spawn": list(p.spawn),
+                     "mouth": list(p.mouth), "weight": p.weight} for p in sc.portals],
+    }
+
+
 def _f(v: float, nd: int = 4) -> str:
     return f"{v:.{nd}f}"
 
@@ -196,7 +212,7 @@ def _t(t_ms: float) -> str:
 
 def _write_all(out_dir: Path, name: str, sensors: list[SensorInfo], portals: list[PortalSpec], world: World,
                frames: Iterable[tuple[str, object, list, list, list[EventRow]]], ts_form: str, log_form: str,
-               include_poses: bool, comment: str) -> Path:
+               include_poses: bool, comment: str, meta: dict | None = None) -> Path:
     if ts_form not in TS_FORMS:
         raise ValueError(f"ts_form {ts_form!r}: expected one of {', '.join(TS_FORMS)}")
     if log_form not in LOG_FORMS:
@@ -228,6 +244,8 @@ def _write_all(out_dir: Path, name: str, sensors: list[SensorInfo], portals: lis
             fe.write(f"{_t(e.t_ms)},{e.track_id},{e.event},{_f(e.x)},{_f(e.y)},{_f(e.angle)},{e.portal}\n")
     (out_dir / "truth" / "calibration.json").write_text(json.dumps(_calibration(sensors), indent=2) + "\n")
     (out_dir / "truth" / "map.json").write_text(json.dumps(_map_json(world)) + "\n")
+    if meta is not None:
+        (out_dir / "truth" / "scenario.json").write_text(json.dumps(meta, indent=2) + "\n")
     site = out_dir / "site.toml"
     site.write_text(_site_toml(name, sensors, {s.id: logs[s.id].name for s in sensors}, portals,
                                include_poses, comment), encoding="utf-8")
@@ -258,7 +276,8 @@ def write_simulation(result: SimResult, out_dir: Path, ts_form: str = "epoch", l
     comment = (f"simulated by peopleflow: scenario {result.scenario.name!r}, {result.duration_s:g} s, "
                f"seed {result.seed}")
     return _write_all(Path(out_dir), result.scenario.name, result.sensors, result.portals, result.world,
-                      frames(), ts_form, log_form, include_poses, comment)
+                      frames(), ts_form, log_form, include_poses, comment,
+                      _meta(result.scenario, result.duration_s, result.seed, ts_form, log_form))
 
 
 def write_scenario(scenario: Scenario, duration_s: float, out_dir: Path, seed: int = 0,
@@ -282,4 +301,5 @@ def write_scenario(scenario: Scenario, duration_s: float, out_dir: Path, seed: i
 
     comment = f"simulated by peopleflow: scenario {scenario.name!r}, {duration_s:g} s, seed {seed}"
     return _write_all(Path(out_dir), scenario.name, sensors, list(scenario.portals), scenario.world, frames(),
-                      ts_form or scenario.ts_form, log_form or scenario.log_form, include_poses, comment)
+                      ts_form or scenario.ts_form, log_form or scenario.log_form, include_poses, comment,
+                      _meta(scenario, duration_s, seed, ts_form or scenario.ts_form, log_form or scenario.log_form))
