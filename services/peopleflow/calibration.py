@@ -298,23 +298,51 @@ class _EgoMotion:
     t_ns: np.ndarray  # mid times of consecutive scan pairs
     yaw_rate: np.ndarray  # rad/s
     speed: np.ndarray  # m/s of the sensor
+    stamps_ns: np.ndarray  # the sensor's scan stamps
+    incs: np.ndarray  # (n, 3): pose of scan i in the frame of scan i-1 (row 0: identity)
+
+    def relative(self, t_from_ns: float, t_to_ns: float) -> Pose:
+        """The sensor's pose at t_to in its own frame at t_from (motion interpolated)."""
+        return icp.compose(icp.invert(self._at(t_from_ns)), self._at(t_to_ns))
+
+    def _at(self, t: float) -> Pose:
+        st = self.stamps_ns
+        i = int(np.clip(np.searchsorted(st, t, side="right") - 1, 0, len(st) - 1))
+        base = self._cum[i]
+        if i + 1 < len(st) and t > st[i]:
+            f = float((t - st[i]) / max(st[i + 1] - st[i], 1))
+            dx, dy, dth = self.incs[i + 1]
+            return icp.compose(base, (f * dx, f * dy, f * dth))
+        if i == 0 and t < st[0] and len(st) > 1:
+            f = float((t - st[0]) / max(st[1] - st[0], 1))
+            dx, dy, dth = self.incs[1]
+            return icp.compose(base, (f * dx, f * dy, f * dth))
+        return base
+
+    def __post_init__(self) -> None:
+        cum: list[Pose] = [(0.0, 0.0, 0.0)]
+        for k in range(1, len(self.incs)):
+            cum.append(icp.compose(cum[-1], tuple(self.incs[k])))
+        self._cum = cum
 
 
 def ego_motion(rec: SensorRecording, mask: np.ndarray | None = None, keep: float = 0.8) -> _EgoMotion:
-    """Scan-to-scan ICP of one sensor's own scans: its yaw rate and speed over time."""
+    """Scan-to-scan ICP of one sensor's own scans: its motion, yaw rate and speed over time."""
     ang = rec.angles
     prev_ref = None
     pose: Pose = (0.0, 0.0, 0.0)
     ts, w, v = [], [], []
+    incs = np.zeros((len(rec.stamps_ns), 3))
     for i in range(len(rec.stamps_ns)):
-        pts = icp.voxel_downsample(_scan_points(rec.ranges[i], ang, mask), 0.05)
+        pts = icp.voxel_downsample(_scan_points(rec.ranges[i], ang, mask), 0.06)
         if len(pts) < 20:
             prev_ref = None
             continue
         if prev_ref is not None:
             dt = (rec.stamps_ns[i] - rec.stamps_ns[i - 1]) / 1e9
-            r = icp.trimmed_icp(prev_ref, pts, pose, keep=keep, max_dist=0.5, max_iter=30)
+            r = icp.trimmed_icp(prev_ref, pts, pose, keep=keep, max_dist=0.5, max_iter=25)
             pose = r.pose
+            incs[i] = pose
             if dt > 0:
                 ts.append((rec.stamps_ns[i] + rec.stamps_ns[i - 1]) // 2)
                 w.append(pose[2] / dt)
@@ -323,7 +351,7 @@ def ego_motion(rec: SensorRecording, mask: np.ndarray | None = None, keep: float
             prev_ref = icp.Reference.of(pts)
         except ValueError:
             prev_ref = None
-    return _EgoMotion(np.asarray(ts, dtype=np.int64), np.asarray(w), np.asarray(v))
+    return _EgoMotion(np.asarray(ts, dtype=np.int64), np.asarray(w), np.asarray(v), rec.stamps_ns.copy(), incs)
 
 
 def _self_mask(model: bg.BackgroundModel, rec: SensorRecording) -> np.ndarray:
@@ -332,124 +360,80 @@ def _self_mask(model: bg.BackgroundModel, rec: SensorRecording) -> np.ndarray:
     return ~(np.isfinite(model.mean) & (frac > 0.6) & (model.std < 0.05))
 
 
-def _calibrate_moving(ref: SensorRecording, oth: SensorRecording, m_ref: bg.BackgroundModel,
-                      m_oth: bg.BackgroundModel, rel_guess: Pose | None, params: CalibrationParams,
-                      ego_cache: dict[str, _EgoMotion]) -> tuple[Pose, SensorFit]:
-    mask_a, mask_b = _self_mask(m_ref, ref), _self_mask(m_oth, oth)
-    for rec, mask in ((ref, mask_a), (oth, mask_b)):
-        if rec.id not in ego_cache:
-            ego_cache[rec.id] = ego_motion(rec, mask)
-    ea, eb = ego_cache[ref.id], ego_cache[oth.id]
-    warnings: list[str] = []
-    tres = temporal.signal_offset(ea.t_ns, ea.yaw_rate, eb.t_ns, eb.yaw_rate, max_offset_s=params.max_offset_s)
-    offset_s = tres.offset_s
-    warnings += tres.warnings
-    ang_a, ang_b = ref.angles, oth.angles
-    ta = ref.stamps_ns.astype(np.float64) / 1e9
-    tw = ea.t_ns.astype(np.float64) / 1e9
-    pose = rel_guess
-    rmse, keep, overlap = 0.0, 0.6, 0.0
-    it = 0
-    for it in range(1, params.iterations + 1):  # noqa: B007 (reported)
-        # pairs: each other-scan with the reference scan nearest on the reference clock,
-        # ranked by how far the platform can have moved between the two
-        tb = oth.stamps_ns.astype(np.float64) / 1e9 + offset_s
-        j = np.clip(np.searchsorted(ta, tb), 1, len(ta) - 1)
-        j = np.where(np.abs(ta[j - 1] - tb) < np.abs(ta[j] - tb), j - 1, j)
-        dt = np.abs(ta[j] - tb)
-        k = np.clip(np.searchsorted(tw, tb), 0, max(len(tw) - 1, 0))
-        wv = np.abs(ea.yaw_rate[k]) if len(tw) else np.zeros(len(tb))
-        sv = ea.speed[k] if len(tw) else np.zeros(len(tb))
-        motion = dt * (wv * 5.0 + sv)  # metres a point 5 m away can have moved
-        order = np.argsort(motion)
-        chosen = [int(i) for i in order if dt[i] <= max(params.max_pair_dt_s, 0.6 * oth.period_s)][: params.pairs]
-        if not chosen:
-            chosen = [int(i) for i in order[: params.pairs]]
-        refs, movs = [], []
-        for i in chosen:
-            a_pts = icp.voxel_downsample(_scan_points(ref.ranges[j[i]], ang_a, mask_a), 0.03)
-            b_pts = icp.voxel_downsample(_scan_points(oth.ranges[i], ang_b, mask_b), 0.03)
-            if len(a_pts) >= 20 and len(b_pts) >= 20:
-                refs.append(a_pts)
-                movs.append(b_pts)
-        if not refs:
-            raise ValueError(f"sensor {oth.id!r}: no usable simultaneous scans with {ref.id!r}")
-        if pose is None:
-            # no guess: global search on the stillest pair, confirmed by the next ones
-            cands = []
-            for q in range(min(3, len(refs))):
-                ar = icp.align(refs[q], movs[q], seed=params.seed, tune=False)
-                cands.append(ar)
-            scores = []
-            for c in cands:
-                s = np.mean([icp.overlap_fraction(icp.Reference.of(refs[q]), movs[q], c.pose)
-                             for q in range(min(8, len(refs)))])
-                scores.append(s)
-            pose = cands[int(np.argmax(scores))].pose
-        new_pose, rmse, keep = multi_icp(refs, movs, pose, params)
-        overlap = float(np.mean([icp.overlap_fraction(icp.Reference.of(a), b, new_pose) for a, b in zip(refs, movs, strict=True)]))
-        d, dyaw = icp.pose_distance(new_pose, pose)
-        pose = new_pose
-        if it > 1 and d < 0.001 and dyaw < math.radians(0.01):
-            break
-    fit = SensorFit(0.0, 0.0, 0.0, offset_s * 1e3, rmse, overlap, keep, tres.score, tres.peak_ratio, warnings, it)
-    return pose, fit
+@dataclass
+class _Pair:
+    ref: icp.Reference  # reference scan at t_a
+    mov: np.ndarray  # other sensor's scan points at t_b
+    motion: Pose  # reference sensor's pose at t_b in its frame at t_a
 
 
-def multi_icp(refs: list[np.ndarray], movs: list[np.ndarray], init: Pose, params: CalibrationParams,
-              ) -> tuple[Pose, float, float]:
-    """One rigid pose for many (reference scan, other scan) pairs: all pairs stacked in one
-    trimmed ICP, the kept share tuned by differential evolution."""
-    # each pair finds its correspondences in its own reference scan; the residual rows of
-    # all pairs are trimmed together and solved for the one pose
-    prepared = [icp.Reference.of(a) for a in refs]
-
-    def run(keep: float, start: Pose) -> icp.IcpRun:
-        return _multi_trimmed(prepared, movs, start, keep)
-
-    from scipy.optimize import differential_evolution
-
-    cache: dict[int, icp.IcpRun] = {}
-
-    def psi(v: np.ndarray) -> float:
-        key = int(round(float(v[0]) * 100))
-        if key not in cache:
-            cache[key] = run(key / 100.0, init)
-        return (cache[key].rmse + 1e-4) / (key / 100.0) ** 2
-
-    if params.tune:
-        res = differential_evolution(psi, [(0.3, 1.0)], seed=params.seed, maxiter=6, popsize=5, tol=1e-3,
-                                     polish=False, init="sobol")
-        keep = int(round(float(res.x[0]) * 100)) / 100.0
-    else:
-        keep = 0.7
-    r = run(keep, init)
-    r = run(keep, r.pose)
-    return r.pose, r.rmse, keep
+def _pairs(ref: SensorRecording, oth: SensorRecording, ea: _EgoMotion, offset_s: float, mask_a: np.ndarray,
+           mask_b: np.ndarray, n: int, max_dt_s: float) -> list[_Pair]:
+    """Simultaneous scan pairs, spread over the recording, each with the platform's motion
+    between the two scans (from the reference's ego-motion) to compensate."""
+    ta = ref.stamps_ns.astype(np.float64)
+    tb = oth.stamps_ns.astype(np.float64) + offset_s * 1e9
+    j = np.clip(np.searchsorted(ta, tb), 1, len(ta) - 1)
+    j = np.where(np.abs(ta[j - 1] - tb) < np.abs(ta[j] - tb), j - 1, j)
+    dt = np.abs(ta[j] - tb) / 1e9
+    cand = np.nonzero(dt <= max_dt_s)[0]
+    if len(cand) == 0:
+        cand = np.argsort(dt)[:n]
+    # the closest in time first within each stretch of the recording: spread, not clumped
+    chunks = np.array_split(cand, min(n, len(cand)))
+    chosen = [int(c[np.argmin(dt[c])]) for c in chunks if len(c)]
+    out = []
+    for i in chosen:
+        a_ref = _scan_cache(ref, int(j[i]), mask_a, True)
+        b_pts = _scan_cache(oth, i, mask_b, False)
+        if a_ref is not None and b_pts is not None:
+            out.append(_Pair(a_ref, b_pts, ea.relative(ta[j[i]], tb[i])))
+    return out
 
 
-def _multi_trimmed(refs: list[icp.Reference], movs: list[np.ndarray], init: Pose, keep: float,
-                   max_iter: int = 40, max_dist: float = 0.5) -> icp.IcpRun:
+_SCAN_CACHE: dict[tuple[int, int, bool], Any] = {}
+
+
+def _scan_cache(rec: SensorRecording, i: int, mask: np.ndarray, as_ref: bool):
+    """A scan's points (or prepared Reference), built once per calibration run."""
+    key = (id(rec.ranges), i, as_ref)
+    if key not in _SCAN_CACHE:
+        pts = icp.voxel_downsample(_scan_points(rec.ranges[i], rec.angles, mask), 0.03)
+        _SCAN_CACHE[key] = None if len(pts) < 20 else (icp.Reference.of(pts) if as_ref else pts)
+    return _SCAN_CACHE[key]
+
+
+def _multi_trimmed(pairs: list[_Pair], init: Pose, keep: float, max_iter: int = 30,
+                   max_dist: float = 0.5) -> icp.IcpRun:
+    """One pose X for many pairs: reference point ~ motion_k o X o other point, trimmed
+    point-to-line ICP over all pairs' correspondences together."""
     pose = init
     rmse = float("inf")
     it = 0
     kept = 0
     for it in range(1, max_iter + 1):  # noqa: B007 (reported)
         A_rows, y_rows, res_all = [], [], []
-        for ref, mov in zip(refs, movs, strict=True):
-            q = icp.transform(mov, pose)
-            d, idx = ref.tree.query(q, distance_upper_bound=max_dist)
+        for pr in pairs:
+            u = icp.transform(pr.mov, pose)  # in the reference frame at t_b
+            q = icp.transform(u, pr.motion)  # in the reference frame at t_a
+            d, idx = pr.ref.tree.query(q, distance_upper_bound=max_dist)
             ok = np.isfinite(d)
-            qs, a = q[ok], ref.points[idx[ok]]
-            nrm = ref.normals[idx[ok]]
-            good = ref.quality[idx[ok]] > 0.6
+            if not ok.any():
+                continue
+            us, qs, a = u[ok], q[ok], pr.ref.points[idx[ok]]
+            good = pr.ref.quality[idx[ok]] > 0.6
             diff = qs - a
-            perp = np.column_stack([-qs[:, 1], qs[:, 0]])
-            # point-to-line where the line is defined, point-to-point elsewhere (as rows)
-            n_ = np.where(good[:, None], nrm, diff / np.maximum(np.hypot(diff[:, 0], diff[:, 1]), 1e-9)[:, None])
-            A_rows.append(np.column_stack([n_[:, 0], n_[:, 1], (n_ * perp).sum(axis=1)]))
+            n_ = np.where(good[:, None], pr.ref.normals[idx[ok]],
+                          diff / np.maximum(np.hypot(diff[:, 0], diff[:, 1]), 1e-9)[:, None])
+            c, s_ = math.cos(pr.motion[2]), math.sin(pr.motion[2])
+            # d q / d(increment on X) = R_motion [I | perp(u)]
+            nr = np.column_stack([c * n_[:, 0] + s_ * n_[:, 1], -s_ * n_[:, 0] + c * n_[:, 1]])
+            perp = np.column_stack([-us[:, 1], us[:, 0]])
+            A_rows.append(np.column_stack([nr[:, 0], nr[:, 1], (nr * perp).sum(axis=1)]))
             y_rows.append(-(n_ * diff).sum(axis=1))
             res_all.append(np.hypot(diff[:, 0], diff[:, 1]))
+        if not A_rows:
+            break
         A = np.vstack(A_rows)
         y = np.concatenate(y_rows)
         dists = np.concatenate(res_all)
@@ -464,6 +448,95 @@ def _multi_trimmed(refs: list[icp.Reference], movs: list[np.ndarray], init: Pose
         if np.abs(delta).max() < 1e-6:
             break
     return icp.IcpRun(pose, rmse, it, kept)
+
+
+def multi_icp(pairs: list[_Pair], init: Pose, params: CalibrationParams) -> tuple[Pose, float, float]:
+    """The pose over many pairs, the kept share tuned by differential evolution (on a subset
+    of the pairs, for time) on psi = rmse / keep**2."""
+    from scipy.optimize import differential_evolution
+
+    sub = pairs[:: max(1, len(pairs) // 10)]
+    cache: dict[int, icp.IcpRun] = {}
+
+    def psi(v: np.ndarray) -> float:
+        key = int(round(float(v[0]) * 50))
+        if key not in cache:
+            cache[key] = _multi_trimmed(sub, init, key / 50.0, max_iter=20)
+        return (cache[key].rmse + 1e-4) / (key / 50.0) ** 2
+
+    if params.tune:
+        res = differential_evolution(psi, [(0.3, 1.0)], seed=params.seed, maxiter=6, popsize=5, tol=1e-3,
+                                     polish=False, init="sobol")
+        keep = int(round(float(res.x[0]) * 50)) / 50.0
+    else:
+        keep = 0.7
+    r = _multi_trimmed(pairs, init, keep)
+    return r.pose, r.rmse, keep
+
+
+def _calibrate_moving(ref: SensorRecording, oth: SensorRecording, m_ref: bg.BackgroundModel,
+                      m_oth: bg.BackgroundModel, rel_guess: Pose | None, params: CalibrationParams,
+                      ego_cache: dict[str, _EgoMotion]) -> tuple[Pose, SensorFit]:
+    mask_a, mask_b = _self_mask(m_ref, ref), _self_mask(m_oth, oth)
+    for rec, mask in ((ref, mask_a), (oth, mask_b)):
+        if rec.id not in ego_cache:
+            ego_cache[rec.id] = ego_motion(rec, mask)
+    ea, eb = ego_cache[ref.id], ego_cache[oth.id]
+    warnings: list[str] = []
+    # time first: the yaw rate of a rigid platform is the same for every sensor on it,
+    # whatever their poses, so this needs no spatial estimate
+    tres = temporal.signal_offset(ea.t_ns, ea.yaw_rate, eb.t_ns, eb.yaw_rate, max_offset_s=params.max_offset_s)
+    offset_s = tres.offset_s
+    warnings += tres.warnings
+    max_dt = max(params.max_pair_dt_s, 0.5 * oth.period_s)
+    pose = rel_guess
+    rmse, keep, overlap = 0.0, 0.6, 0.0
+    it = 0
+    for it in range(1, params.iterations + 1):  # noqa: B007 (reported)
+        pairs = _pairs(ref, oth, ea, offset_s, mask_a, mask_b, params.pairs, max_dt)
+        if not pairs:
+            raise ValueError(f"sensor {oth.id!r}: no usable simultaneous scans with {ref.id!r}")
+        if pose is None:
+            # no guess: global search on a few pairs, the pose most pairs agree with wins
+            cands = [icp.align(pr.ref.points, pr.mov, seed=params.seed, tune=False).pose
+                     for pr in pairs[:: max(1, len(pairs) // 4)][:4]]
+            scores = [np.mean([icp.overlap_fraction(pr.ref, pr.mov, icp.compose(pr.motion, c)) for pr in pairs])
+                      for c in cands]
+            pose = cands[int(np.argmax(scores))]
+        new_pose, rmse, keep = multi_icp(pairs, pose, params)
+        overlap = float(np.mean([icp.overlap_fraction(pr.ref, pr.mov, icp.compose(pr.motion, new_pose))
+                                 for pr in pairs]))
+        d, dyaw = icp.pose_distance(new_pose, pose)
+        pose = new_pose
+        # time again, finer: the offset that makes the motion-compensated pairs fit best
+        new_off = _refine_offset_moving(ref, oth, ea, pose, offset_s, keep, mask_a, mask_b, params, max_dt)
+        dt_change = abs(new_off - offset_s)
+        offset_s = new_off
+        if it > 1 and d < 0.001 and dyaw < math.radians(0.02) and dt_change < 0.002:
+            break
+    fit = SensorFit(0.0, 0.0, 0.0, offset_s * 1e3, rmse, overlap, keep, min(tres.score, 1.0), tres.peak_ratio,
+                    warnings, it)
+    return pose, fit
+
+
+def _refine_offset_moving(ref: SensorRecording, oth: SensorRecording, ea: _EgoMotion, pose: Pose, offset_s: float,
+                          keep: float, mask_a: np.ndarray, mask_b: np.ndarray, params: CalibrationParams,
+                          max_dt: float) -> float:
+    """Offset minimising the pairs' ICP error at the fixed pose, searched around the
+    current estimate (+- one scan period, 10 ms then 1 ms steps)."""
+    period = max(oth.period_s, ref.period_s, 0.02)
+
+    def cost(tau: float) -> float:
+        prs = _pairs(ref, oth, ea, tau, mask_a, mask_b, max(10, params.pairs // 2), max_dt)
+        return _multi_trimmed(prs, pose, keep, max_iter=1).rmse if prs else float("inf")
+
+    best = offset_s
+    for step, half in ((0.01, period), (0.002, 0.012)):
+        taus = np.arange(best - half, best + half + step / 2, step)
+        costs = np.array([cost(float(t)) for t in taus])
+        k = int(np.argmin(costs))
+        best = float(taus[k])
+    return best
 
 
 # ---------------------------------------------------------------------------- entry point
@@ -484,6 +557,7 @@ def calibrate(recordings: list[SensorRecording], params: CalibrationParams | Non
     result = CalibrationResult(ref.id, {ref.id: SensorFit(*ref_pose, 0.0)}, motion, models)
     result.relative[ref.id] = (0.0, 0.0, 0.0)
     ego_cache: dict[str, _EgoMotion] = {}
+    _SCAN_CACHE.clear()
     for oth in recordings[1:]:
         guess = icp.compose(icp.invert(ref_pose), oth.pose_guess) if oth.pose_guess is not None else None
         if motion == "fixed":
@@ -495,4 +569,5 @@ def calibrate(recordings: list[SensorRecording], params: CalibrationParams | Non
         result.sensors[oth.id] = fit
         result.relative[oth.id] = rel
         result.warnings += [f"{oth.id}: {w}" for w in fit.warnings]
+    _SCAN_CACHE.clear()
     return result
