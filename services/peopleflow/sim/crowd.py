@@ -345,7 +345,7 @@ class Crowd:
             lh = self.heading[:n][li]
             lat = np.column_stack([-np.sin(lh), np.cos(lh)])
             target = pos[li] + lat * self.slot[:n][fol, None]
-            gain = 1.2
+            gain = 2.0
             v_des[fol] = vel[li] + gain * (target - pos[fol])
             sp = np.hypot(v_des[fol, 0], v_des[fol, 1])
             cap = np.maximum(self.v_pref[:n][fol] * 1.3, 0.3)
@@ -361,7 +361,7 @@ class Crowd:
             d = np.hypot(diff[..., 0], diff[..., 1])
             np.fill_diagonal(d, np.inf)
             same_group = (np.where(solo, pid, leader)[:, None] == np.where(solo, pid, leader)[None, :])
-            strength = np.where(same_group, 0.6, 2.0)
+            strength = np.where(same_group, 0.3, 2.0)
             mag = strength * np.exp((2 * _BODY_R - d) / 0.3) * (d < 3.0)
             force += np.sum(mag[..., None] * diff / np.maximum(d, 1e-6)[..., None], axis=1)
         if len(self.obstacles):
