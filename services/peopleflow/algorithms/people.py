@@ -78,7 +78,8 @@ def cluster_legs(
 
 
 def _split_group(idx: list[int], xy: np.ndarray, max_d: float) -> list[list[int]]:
-    """At most two legs per person: nearest pairs first, the rest alone."""
+    """At most two legs per person: the pairing with the most pairs, then the least total
+    leg distance (exhaustive for the small groups a mode gathers; greedy beyond 8 legs)."""
     if len(idx) == 1:
         return [idx]
     if len(idx) == 2:
@@ -86,18 +87,41 @@ def _split_group(idx: list[int], xy: np.ndarray, max_d: float) -> list[list[int]
         return [idx] if np.hypot(*(xy[a] - xy[b])) <= max_d else [[a], [b]]
     sub = xy[idx]
     d = np.hypot(*(sub[:, None, :] - sub[None, :, :]).transpose(2, 0, 1))
-    iu, ju = np.triu_indices(len(idx), 1)
-    order = np.argsort(d[iu, ju], kind="stable")
-    used = np.zeros(len(idx), dtype=bool)
-    out = []
-    for o in order:
-        i, j = iu[o], ju[o]
-        if d[i, j] > max_d:
-            break
-        if not used[i] and not used[j]:
-            used[i] = used[j] = True
-            out.append([idx[i], idx[j]])
-    out.extend([[idx[i]] for i in np.flatnonzero(~used)])
+    n = len(idx)
+    if n <= 8:
+        best: tuple[int, float, list[tuple[int, int]]] = (0, 0.0, [])
+
+        def search(rest: tuple[int, ...], pairs: list[tuple[int, int]], cost: float) -> None:
+            nonlocal best
+            if len(pairs) + len(rest) // 2 < best[0]:
+                return  # cannot beat the best pair count
+            if not rest:
+                if len(pairs) > best[0] or (len(pairs) == best[0] and cost < best[1]):
+                    best = (len(pairs), cost, list(pairs))
+                return
+            i, others = rest[0], rest[1:]
+            search(others, pairs, cost)  # i stays alone
+            for j in others:
+                if d[i, j] <= max_d:
+                    search(tuple(k for k in others if k != j), [*pairs, (i, j)], cost + float(d[i, j]))
+
+        search(tuple(range(n)), [], 0.0)
+        chosen = best[2]
+    else:
+        iu, ju = np.triu_indices(n, 1)
+        order = np.argsort(d[iu, ju], kind="stable")
+        taken = np.zeros(n, dtype=bool)
+        chosen = []
+        for o in order:
+            i, j = int(iu[o]), int(ju[o])
+            if d[i, j] > max_d:
+                break
+            if not taken[i] and not taken[j]:
+                taken[i] = taken[j] = True
+                chosen.append((i, j))
+    used = {k for pr in chosen for k in pr}
+    out = [[idx[i], idx[j]] for i, j in chosen]
+    out.extend([[idx[i]] for i in range(n) if i not in used])
     return out
 
 

@@ -1,0 +1,86 @@
+"""Scoring: CLEAR-MOT counts, ID switches, detection AP, event F1, the eval command."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from peopleflow import evaluation as ev
+from peopleflow.cli import main as cli
+
+
+def frames(rows):
+    out = {}
+    for t, i, x, y, *st in rows:
+        out.setdefault(float(t), []).append(ev.Obj(i, x, y, st[0] if st else ""))
+    return out
+
+
+def test_perfect_tracks_score_one():
+    truth = frames([(t, 1, 0.1 * t, 0.0, "walk") for t in range(10)])
+    hyp = frames([(t, 7, 0.1 * t + 0.05, 0.0, "walk") for t in range(10)])
+    m = ev.clear_mot(truth, hyp, 0.5)
+    assert m.mota == 1.0 and m.id_switches == 0 and m.misses == 0 and m.false_positives == 0
+    assert m.motp == pytest.approx(0.05)
+    assert m.state_accuracy == 1.0
+
+
+def test_id_switch_misses_and_false_positives():
+    truth = frames([(t, 1, 0.0, 0.0) for t in range(10)])
+    hyp = frames([(t, 5 if t < 5 else 6, 0.0, 0.0) for t in range(10)] + [(3, 9, 4.0, 4.0)])
+    m = ev.clear_mot(truth, hyp, 0.5)
+    assert m.id_switches == 1 and m.false_positives == 1 and m.misses == 0
+    assert m.mota == pytest.approx(1 - 2 / 10)
+    far = frames([(t, 5, 0.0, 0.8) for t in range(10)])
+    m = ev.clear_mot(truth, far, 0.5)
+    assert m.misses == 10 and m.false_positives == 10 and m.mota == -1.0
+
+
+def test_dont_care_truth_is_neither_miss_nor_false_positive():
+    truth = frames([(t, 1, 0.0, 0.0) for t in range(4)])
+    for objs in truth.values():
+        objs[0].care = False
+    m = ev.clear_mot(truth, frames([(0, 3, 0.0, 0.0)]), 0.5)
+    assert m.gt == 0 and m.misses == 0 and m.false_positives == 0
+
+
+def test_frames_join_by_time_within_tolerance():
+    truth = frames([(1000, 1, 0.0, 0.0), (1040, 1, 0.0, 0.0)])
+    hyp = frames([(1000.4, 2, 0.0, 0.0), (1040.2, 2, 0.0, 0.0)])
+    assert ev.clear_mot(truth, hyp, 0.5, time_tol_ms=1.0).mota == 1.0
+
+
+def test_detection_ap_ranks_by_score():
+    truth = frames([(0, 1, 0.0, 0.0), (0, 2, 2.0, 0.0)])
+    dets = {0.0: [ev.Obj(-1, 0.0, 0.0, "", 0.9), ev.Obj(-1, 5.0, 5.0, "", 0.8), ev.Obj(-1, 2.0, 0.1, "", 0.3)]}
+    r = ev.detection_ap(truth, dets, 0.5)
+    assert r.recall == 1.0 and r.precision == pytest.approx(2 / 3)
+    assert r.ap == pytest.approx(0.5 * 1.0 + 0.5 * (2 / 3))
+
+
+def test_event_f1_with_time_tolerance_and_portal():
+    t = [ev.EventRec(1000, 1, "enter", 0, 0, "west"), ev.EventRec(5000, 1, "exit", 0, 0, "east")]
+    h = [ev.EventRec(2500, 4, "enter", 0, 0, "west"), ev.EventRec(5100, 4, "exit", 0, 0, "west")]
+    r = ev.event_scores(t, h, time_tol_ms=2000)
+    assert r.per_event["enter"] == (1, 0, 0)
+    assert r.per_event["exit"] == (0, 1, 1)  # wrong portal
+    assert r.f1(("enter", "exit")) == pytest.approx(0.5)
+
+
+def test_eval_command(tmp_path: Path, capsys):
+    head = "t_ms,track_id,x_m,y_m,vx_mps,vy_mps,heading_rad,state\n"
+    (tmp_path / "truth.csv").write_text(head + "".join(f"{t},1,{t / 100},0,1,0,0,walk\n" for t in range(0, 400, 40)))
+    (tmp_path / "tracks.csv").write_text(head + "".join(f"{t},3,{t / 100},0.1,1,0,0,walk\n" for t in range(0, 400, 40))
+                                         + "400,3,abc,0,0,0,0,walk\n")
+    ev_head = "t_ms,track_id,event,x_m,y_m,angle_rad,portal\n"
+    (tmp_path / "te.csv").write_text(ev_head + "0,1,enter,0,0,0,west\n0,1,walk,0,0,0,\n")
+    (tmp_path / "he.csv").write_text(ev_head + "120,3,enter,0,0,0,west\n")
+    rc = cli(["eval", "--tracks", str(tmp_path / "tracks.csv"), "--truth", str(tmp_path / "truth.csv"),
+              "--events", str(tmp_path / "he.csv"), "--truth-events", str(tmp_path / "te.csv"),
+              "--detections", str(tmp_path / "truth.csv")])
+    out, err = capsys.readouterr()
+    assert rc == 0
+    assert "MOTA 1.0000" in out and "enter/exit F1 1.0000" in out and "walk/stop F1 0.0000" in out
+    assert f"{tmp_path / 'tracks.csv'}:12: x_m: not a number" in err  # bad line named, the rest scored
+    assert cli(["eval", "--tracks", str(tmp_path / "nope.csv"), "--truth", str(tmp_path / "truth.csv")]) == 2

@@ -1,0 +1,86 @@
+"""Foreground against a per-beam background: threshold in beam spreads with a floor,
+blobs of 1-2 points dropped, returns farther than the background never foreground."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from peopleflow.algorithms.detectors import (
+    BackgroundDetector,
+    Detection,
+    Detector,
+    SegmentDetector,
+    make_detector,
+)
+from peopleflow.algorithms.foreground import ForegroundParams, foreground, threshold_mask
+
+N = 361
+ANGLES = np.radians(np.linspace(-90, 90, N))
+
+
+def wall(r: float = 5.0) -> np.ndarray:
+    return np.full(N, r, dtype=np.float32)
+
+
+def test_person_is_foreground_and_small_blobs_are_dropped():
+    mean, std = wall(), np.full(N, 0.02, dtype=np.float32)
+    r = wall().copy()
+    r[100:110] = 3.0  # a leg-sized blob of 10 beams
+    r[200] = 2.0  # one-beam spike
+    r[250:252] = 2.5  # two-beam blob
+    pts, beams, labels = foreground(r, ANGLES, mean, std)
+    assert set(beams.tolist()) == set(range(100, 110))
+    assert len(np.unique(labels)) == 1
+    assert np.allclose(np.hypot(*pts.T), 3.0)
+
+
+def test_farther_than_background_is_not_foreground():
+    mean, std = wall(), np.full(N, 0.02, dtype=np.float32)
+    r = wall().copy()
+    r[50:60] = 7.0  # through a gap that is normally closed: an error, not a person
+    assert not threshold_mask(r, mean, std, ForegroundParams()).any()
+
+
+def test_threshold_is_in_units_of_the_beam_spread_with_a_floor():
+    mean = wall()
+    std = np.full(N, 0.02, dtype=np.float32)
+    std[:180] = 0.2  # noisy half (e.g. grazing incidence)
+    r = wall() - 0.3  # 0.3 m nearer everywhere
+    m = threshold_mask(r, mean, std, ForegroundParams(k_sigma=3.0, floor_m=0.1))
+    assert not m[:180].any()  # 0.3 < 3 * 0.2
+    assert m[180:].all()  # 0.3 > max(3 * 0.02, 0.1)
+    m = threshold_mask(wall() - 0.08, mean, std, ForegroundParams(k_sigma=3.0, floor_m=0.1))
+    assert not m.any()  # below the floor even where 3 sigma is only 0.06
+
+
+def test_unknown_background_sees_anything_as_foreground():
+    mean = np.full(N, np.nan, dtype=np.float32)
+    std = np.full(N, 0.02, dtype=np.float32)
+    r = np.full(N, np.nan, dtype=np.float32)
+    r[10:15] = 4.0
+    _, beams, _ = foreground(r, ANGLES, mean, std)
+    assert beams.tolist() == list(range(10, 15))
+
+
+def test_background_detector_learns_then_detects():
+    det = BackgroundDetector(None, bg=__import__("peopleflow.algorithms.detectors", fromlist=["x"]).BackgroundParams(learn_scans=20))
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        d = det.detect(wall() + rng.normal(0, 0.01, N).astype(np.float32), ANGLES)
+        assert not d.ready and len(d) == 0
+    r = wall().copy()
+    r[100:108] = 2.0
+    d = det.detect(r, ANGLES)
+    assert d.ready and set(d.beams.tolist()) == set(range(100, 108))
+    assert isinstance(det, Detector) and isinstance(d, Detection)
+
+
+def test_make_detector_picks_by_name():
+    assert isinstance(make_detector("background"), BackgroundDetector)
+    assert isinstance(make_detector("segments"), SegmentDetector)
+    try:
+        make_detector("boosted")
+    except ValueError as e:
+        assert "boosted" in str(e)
+    else:
+        raise AssertionError("unknown detector accepted")

@@ -1,0 +1,87 @@
+"""Fusion on the reference clock with watermarks: frames come out in time order only
+when every live sensor has delivered data past them (or ended); live, a frame waits at
+most max_wait; poses and clock offsets are applied."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from peopleflow.algorithms.fusion import (
+    FreeSpace,
+    Fuser,
+    FusionParams,
+    SensorPoints,
+    apply_pose,
+    compensate,
+    visible,
+)
+
+MS = 1_000_000
+
+
+def sp(sensor: str, t_ms: float, seq: int, pts=((1.0, 0.0),)) -> SensorPoints:
+    p = np.array(pts, dtype=float).reshape(-1, 2)
+    return SensorPoints(sensor, int(t_ms * MS), seq, p, np.ones(len(p)))
+
+
+def test_frames_wait_for_the_slow_sensor_then_come_in_order():
+    f = Fuser("ref", ["ref", "other"], FusionParams(window_ms=60))
+    for k in range(5):  # the reference races ahead (25 Hz)
+        f.add(sp("ref", 40 * k, k))
+    assert f.poll() == []  # nothing from "other" yet: every frame waits
+    f.add(sp("other", 50, 0, ((5.0, 5.0),)))  # other's first scan, past frames 0 and 40
+    out = f.poll()
+    assert [fr.t_ns // MS for fr in out] == [0, 40]
+    assert out[1].scan_seqs == {"ref": 1, "other": 0}
+    assert len(out[1].points) == 2
+    f.add(sp("other", 150, 1))
+    assert [fr.t_ns // MS for fr in f.poll()] == [80, 120]
+    f.end("other")
+    assert [fr.t_ns // MS for fr in f.poll()] == [160]
+
+
+def test_window_and_acks():
+    f = Fuser("ref", ["ref", "other"], FusionParams(window_ms=30))
+    f.add(sp("other", 0, 0, ((9.0, 9.0),)))
+    f.add(sp("other", 100, 1, ((9.0, 9.0),)))
+    f.add(sp("ref", 50, 0))
+    fr = f.poll()[0]
+    assert "other" not in fr.scan_seqs and len(fr.points) == 1  # both of other's scans are 50 ms away
+    assert fr.acks == {"other": 0, "ref": 0}  # scans at or before the frame are done with
+
+
+def test_live_max_wait_and_dead_sensor():
+    p = FusionParams(max_wait_ms=100, dead_after_ms=1000)
+    f = Fuser("ref", ["ref", "other"], p)
+    f.add(sp("other", 0, 0), wall=0.0)
+    f.add(sp("ref", 40, 0), wall=0.05)
+    assert f.poll(wall=0.1) == []  # waiting for other (it was heard 0.1 s ago)
+    assert len(f.poll(wall=0.16)) == 1  # waited max_wait: out without it
+    f.add(sp("ref", 80, 1), wall=2.0)
+    assert len(f.poll(wall=2.0)) == 1  # other silent for 2 s: not waited for at all
+
+
+def test_flush_and_pose():
+    f = Fuser("ref", ["ref", "other"])
+    f.add(sp("ref", 0, 0))
+    assert f.poll() == []
+    assert len(f.poll(flush=True)) == 1
+    q = apply_pose(np.array([[1.0, 0.0]]), 2.0, 3.0, math.pi / 2)
+    assert np.allclose(q, [[2.0, 4.0]])
+
+
+def test_motion_compensation_moves_points_of_tracked_people():
+    pts = np.array([[0.96, 0.0], [5.0, 5.0]])
+    out = compensate(pts, 0.04, np.array([[1.0, 0.0]]), np.array([[1.0, 0.0]]), 0.5)
+    assert np.allclose(out, [[1.0, 0.0], [5.0, 5.0]])
+
+
+def test_free_space_tells_occluded_from_gone():
+    angles_min, inc = -math.pi / 2, math.radians(0.25)
+    r = np.full(721, 8.0, dtype=np.float32)
+    r[355:366] = 2.0  # someone at 2 m straight ahead
+    fs = FreeSpace.from_scan(r, angles_min, inc, (0.0, 0.0, 0.0))
+    pts = np.array([[4.0, 0.0], [4.0, 2.0], [9.0, 0.0]])
+    assert visible([fs], pts).tolist() == [False, True, False]  # behind the person; in view; behind the wall

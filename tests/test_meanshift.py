@@ -1,0 +1,79 @@
+"""Vectorised mean shift: same clusters as scikit-learn, much faster; people clustering."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from peopleflow.algorithms.meanshift import mean_shift
+from peopleflow.algorithms.people import ClusterParams, Leg, cluster_legs, group_legs
+
+
+def busy_frame(seed: int = 0, people: int = 40) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform([0, -19], [6, 0], (people, 2))
+    legs = np.concatenate([centres + [0.15, 0], centres - [0.15, 0]])
+    return np.concatenate([c + rng.normal(0, 0.03, (int(rng.integers(4, 25)), 2)) for c in legs])
+
+
+def test_same_clusters_as_sklearn():
+    sklearn = pytest.importorskip("sklearn.cluster")
+    from sklearn.metrics import adjusted_rand_score
+
+    pts = busy_frame(1, 20)
+    labels, centres = mean_shift(pts, 0.15)
+    ref = sklearn.MeanShift(bandwidth=0.15).fit(pts)
+    assert len(centres) == len(ref.cluster_centers_)
+    assert adjusted_rand_score(labels, ref.labels_) > 0.99
+
+
+def test_edge_cases():
+    labels, centres = mean_shift(np.zeros((0, 2)), 0.1)
+    assert len(labels) == 0 and centres.shape == (0, 2)
+    labels, centres = mean_shift(np.array([[1.0, 2.0]]), 0.1)
+    assert labels.tolist() == [0] and np.allclose(centres, [[1.0, 2.0]])
+    with pytest.raises(ValueError):
+        mean_shift(np.zeros((3, 2)), 0.0)
+
+
+def test_busy_frame_clusters_well_under_the_frame_period():
+    pts = busy_frame(2, 60)
+    assert len(pts) > 1500
+    times = []
+    for _ in range(5):
+        t = time.perf_counter()
+        mean_shift(pts, 0.15)
+        times.append(time.perf_counter() - t)
+    assert np.median(times) < 0.040  # the SICK's 25 Hz frame period; it takes a few ms
+
+
+def test_two_levels_legs_then_people():
+    rng = np.random.default_rng(3)
+    # person A: two legs 0.3 m apart; person B alone 3 m away with one visible leg
+    pts = np.concatenate([
+        [0.0, 0.15] + rng.normal(0, 0.02, (10, 2)), [0.0, -0.15] + rng.normal(0, 0.02, (10, 2)),
+        [3.0, 0.0] + rng.normal(0, 0.02, (8, 2)),
+    ])
+    legs = cluster_legs(pts)
+    assert len(legs) == 3
+    people = group_legs(legs)
+    assert sorted(len(p.legs) for p in people) == [1, 2]
+    two = next(p for p in people if len(p.legs) == 2)
+    assert abs(two.x) < 0.05 and abs(two.y) < 0.05 and two.score > next(p for p in people if len(p.legs) == 1).score
+
+
+def test_restricted_to_two_legs_and_guided_by_tracks():
+    p = ClusterParams()
+    # two people walking side by side 0.6 m apart: four legs in a row
+    legs = [Leg(0.0, y, 10, 1.0) for y in (-0.45, -0.15, 0.15, 0.45)]
+    people = group_legs(legs, p)
+    assert all(len(q.legs) <= 2 for q in people) and len(people) == 2
+    # mid-stride legs 0.35 apart along x for each person, people 0.6 m apart in y
+    legs = [Leg(-0.17, 0.35, 10, 1.0), Leg(0.17, 0.25, 10, 1.0), Leg(-0.17, -0.25, 10, 1.0), Leg(0.17, -0.35, 10, 1.0)]
+    people = group_legs(legs, p, priors=np.array([[0.0, 0.3], [0.0, -0.3]]))
+    assert len(people) == 2
+    for q in people:
+        ys = [y for _, y in q.legs]
+        assert len(ys) == 2 and (all(y > 0 for y in ys) or all(y < 0 for y in ys))

@@ -1,0 +1,109 @@
+"""Tracker on constructed cases: crossing people, occlusion and reappearance, walk/stop
+hysteresis, confirmation and deletion, visibility-aware coasting."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from peopleflow.algorithms.people import Person
+from peopleflow.algorithms.tracker import Tracker, TrackerParams
+
+DT_NS = 40_000_000  # 25 Hz
+T0 = 1_375_192_800_000_000_000
+
+
+def person(x: float, y: float, legs: bool = True) -> Person:
+    lg = [(x, y + 0.12), (x, y - 0.12)] if legs else [(x, y)]
+    return Person(x, y, 1.0, lg)
+
+
+def run(tracker: Tracker, frames: list[list[Person]], visible=None):
+    out = []
+    for k, people in enumerate(frames):
+        out.append(tracker.step(T0 + k * DT_NS, people, visible))
+    return out
+
+
+def test_crossing_people_keep_their_ids():
+    frames = []
+    for k in range(150):  # 6 s, crossing at 3 s
+        t = k * 0.04
+        frames.append([person(-3 + 1.0 * t, -3 + 1.0 * t), person(-3 + 1.0 * t, 3 - 1.0 * t)])
+    res = run(Tracker(), frames)
+    ids_first = {round(tr.y) for tr in res[20][0]}  # both confirmed
+    assert len(res[20][0]) == 2 and len(ids_first) == 2
+    # who is below at the start is above at the end (they crossed), ids unchanged
+    start = {tr.id: tr.y for tr in res[20][0]}
+    end = {tr.id: tr.y for tr in res[-1][0]}
+    assert set(start) == set(end)
+    for tid in start:
+        assert math.copysign(1, start[tid]) != math.copysign(1, end[tid])
+
+
+def test_occlusion_then_reappearance_keeps_the_id():
+    frames = []
+    for k in range(150):
+        t = k * 0.04
+        x = -3 + 1.2 * t
+        hidden = 2.0 <= t < 3.2  # 1.2 s behind someone else
+        frames.append([] if hidden else [person(x, 0.0)])
+    res = run(Tracker(), frames)
+    before = {tr.id for tr in res[45][0]}
+    after = {tr.id for tr in res[-1][0]}
+    assert len(before) == 1 and before == after
+    # while hidden it coasts (reported for a short while, predicted forward), never ended
+    assert all(not ended for _, ended in res)
+    coasting = [tr for tr in res[52][0]]
+    assert all(tr.coasting for tr in coasting)
+
+
+def test_gone_in_plain_view_is_not_reported_and_ends():
+    frames = [[person(1.0 + 0.04 * k, 0.0)] for k in range(30)] + [[] for _ in range(40)]
+    res = run(Tracker(), frames, visible=lambda xy: np.ones(len(xy), dtype=bool))
+    assert len(res[29][0]) == 1
+    assert len(res[36][0]) == 0  # not reported once the sensors see through its place
+    assert any(len(ended) == 1 for _, ended in res[30:])  # deleted soon after
+
+
+def test_walk_stop_hysteresis():
+    p = TrackerParams()
+    rng = np.random.default_rng(0)
+    frames, x = [], 0.0
+    for k in range(400):
+        t = k * 0.04
+        if t < 4:
+            v = 1.2
+        elif t < 10:
+            v = 0.0
+        else:
+            v = 1.2
+        x += v * 0.04
+        jitter = rng.normal(0, 0.03)  # a standing person's detections sway
+        frames.append([person(x + jitter, 0.0)])
+    res = run(Tracker(p), frames)
+    states = [r[0][0].state if r[0] else None for r in res]
+    changes = [(k, s) for k, s in enumerate(states) if s is not None and (k == 0 or states[k - 1] != s)]
+    # one walk, one stop, one walk: noise never flips the state
+    assert [s for _, s in changes] == ["walk", "stop", "walk"]
+    k_stop = next(k for k, s in changes if s == "stop")
+    k_walk = next(k for k, s in changes[1:] if s == "walk")
+    assert 100 <= k_stop <= 100 + 30  # within 1.2 s of stopping
+    assert 250 <= k_walk <= 250 + 25  # within 1 s of walking again
+
+
+def test_confirmation_and_noise():
+    # a one-frame blip never becomes a track; a person is confirmed after a few frames
+    frames = [[person(5.0, 5.0)]] + [[] for _ in range(10)] + [[person(0.0, 0.0)] for _ in range(10)]
+    res = run(Tracker(), frames)
+    assert all(len(r[0]) == 0 for r in res[:11])
+    assert len(res[-1][0]) == 1
+
+
+def test_heading_follows_motion_and_legs():
+    frames = [[person(0.0, 0.04 * k * 1.0)] for k in range(60)]  # walking along +y
+    res = run(Tracker(), frames)
+    tr = res[-1][0][0]
+    assert abs(tr.heading - math.pi / 2) < 0.2
+    assert tr.state == "walk"
