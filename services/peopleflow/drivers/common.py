@@ -201,7 +201,13 @@ class Client:
                 self.stats.damaged += 1
             if isinstance(exc, StallError):
                 self.stats.stalls += 1
-            self._note_error(str(exc) if exc else f"{transport.name}: session ended")
+            if exc is None:
+                text = f"{transport.name}: session ended"
+            elif isinstance(exc, OSError):
+                text = str(exc)
+            else:  # a decoding surprise or a bug: say what it was, then carry on
+                text = f"{transport.name}: {type(exc).__name__}: {exc}"
+            self._note_error(text)
             self._on_event("disconnected", self.stats.last_error)
             # A session that delivered scans was healthy: retry quickly. Otherwise back off.
             if self._session_scans:
