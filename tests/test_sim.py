@@ -493,3 +493,12 @@ def test_one_sensor_alone_sees_what_it_sees_in_the_full_run():
         assert np.array_equal(a.scan.ranges, b.scan.ranges, equal_nan=True)
     with pytest.raises(KeyError):
         next(iter_simulation(sc, 1.0, only=["nope"]))
+
+
+def test_crosses_segments():
+    from peopleflow.sim.geometry import crosses_segments
+
+    wall = np.array([[1.0, -1.0, 1.0, 1.0]])
+    p = np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 2.0]])
+    q = np.array([[2.0, 0.0], [0.5, 0.0], [2.0, 2.0]])
+    assert list(crosses_segments(p, q, wall)) == [True, False, False]

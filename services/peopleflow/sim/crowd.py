@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import box_segments, nearest_on_segments, point_in_polygon
+from .geometry import box_segments, crosses_segments, nearest_on_segments, point_in_polygon
 from .scenario import Scenario
 
 _STOP_BELOW = 0.2
@@ -345,6 +345,11 @@ class Crowd:
             lh = self.heading[:n][li]
             lat = np.column_stack([-np.sin(lh), np.cos(lh)])
             target = pos[li] + lat * self.slot[:n][fol, None]
+            # A slot behind a wall (the leader in a doorway): follow the leader instead.
+            blocked = crosses_segments(pos[fol], target, self.sc.world.segments)
+            if blocked.any():
+                back = np.column_stack([np.cos(lh), np.sin(lh)]) * 0.6
+                target[blocked] = pos[li[blocked]] - back[blocked]
             gain = 2.0
             v_des[fol] = vel[li] + gain * (target - pos[fol])
             sp = np.hypot(v_des[fol, 0], v_des[fol, 1])

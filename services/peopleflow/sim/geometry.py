@@ -16,6 +16,7 @@ Public functions:
 - `transform_points(points, x, y, yaw)` rigid transform of (N, 2) points
 - `point_in_polygon(px, py, polygon) -> bool array`
 - `nearest_on_segments(points, segments) -> (N, M, 2)` nearest points, for avoidance forces
+- `crosses_segments(p, q, segments) -> (N,) bool` whether the path p[i] -> q[i] crosses a segment
 
 Pure numpy; no state.
 """
@@ -141,3 +142,23 @@ def nearest_on_segments(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
     ee = np.maximum(np.sum(e * e, axis=2), _EPS)
     u = np.clip(np.sum((p[:, None, :] - a) * e, axis=2) / ee, 0.0, 1.0)
     return a + u[..., None] * e
+
+
+def crosses_segments(p: np.ndarray, q: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """Whether each straight path p[i] -> q[i] crosses any of the segments (proper crossings;
+    touching an end point counts)."""
+    p = np.asarray(p, dtype=np.float64).reshape(-1, 2)
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 2)
+    s = np.asarray(segments, dtype=np.float64).reshape(-1, 4)
+    if not len(s) or not len(p):
+        return np.zeros(len(p), dtype=bool)
+    d = (q - p)[:, None, :]
+    a = s[None, :, :2]
+    e = (s[:, 2:] - s[:, :2])[None, :, :]
+    w = a - p[:, None, :]
+    den = d[..., 0] * e[..., 1] - d[..., 1] * e[..., 0]
+    ok = np.abs(den) > _EPS
+    safe = np.where(ok, den, 1.0)
+    t = (w[..., 0] * e[..., 1] - w[..., 1] * e[..., 0]) / safe
+    u = (w[..., 0] * d[..., 1] - w[..., 1] * d[..., 0]) / safe
+    return np.any(ok & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1), axis=1)
