@@ -80,7 +80,9 @@ class _Signal:
         # channel means over all samples (interpolated levels use them for centring)
         n = max(len(self.t), 1)
         self.mean = np.bincount(self.cols, self.vals, minlength=self.channels) / n
-        self.sq_mean = np.bincount(self.cols, self.vals ** 2, minlength=self.channels) / n
+        # per row j: sum over channels of v[j] * v[j + 1] (for interpolated sums of squares)
+        nxt = self.lookup(self.rows + 1, self.cols) if len(self.keys) else np.zeros(0)
+        self.cross = np.bincount(self.rows, self.vals * nxt, minlength=len(self.t)) if len(self.t) else np.zeros(0)
 
     @classmethod
     def dense(cls, t: np.ndarray, v: np.ndarray) -> _Signal:
@@ -180,30 +182,38 @@ def _score_binned(ref: _Signal, oth: _Signal, tau: float, w: float, min_overlap_
 
 
 def _score_interp(ref: _Signal, oth: _Signal, tau: float, min_overlap_s: float) -> float:
-    """Correlate ref's samples with oth's signal linearly interpolated at the same instants.
+    """Pearson correlation of ref's samples with oth's signal linearly interpolated at the
+    same instants, over the samples where both exist; exact, from sparse sums only.
 
-    Only ref's non-zero entries enter the product sum; the centring terms use the channel
-    means (a fine level searches a window far shorter than the recordings, where those
-    terms hardly change with the shift).
+    With b_i = (1 - alpha_i) B[j_i] + alpha_i B[j_i + 1], every sum of b (per channel) and
+    of b squared is a weighted sum over oth's non-zeros (plus the products of consecutive
+    rows, precomputed), so nothing dense is ever built.
     """
     u = ref.t - tau  # ref's sample times on oth's clock
     j = np.searchsorted(oth.t, u, side="right") - 1
     ok = (j >= 0) & (j < len(oth.t) - 1)
     ok[ok] &= oth.gap[j[ok]] <= 3.0 * oth.period  # do not interpolate across a dropout
     n = int(ok.sum())
-    if n * ref.period < min_overlap_s:
+    if n < 3 or n * ref.period < min_overlap_s:
         return -1.0
+    jo = j[ok]
+    al = (u[ok] - oth.t[jo]) / oth.gap[jo]
+    m = len(oth.t)
+    w_sum = np.bincount(jo, 1.0 - al, minlength=m) + np.bincount(jo + 1, al, minlength=m)
+    w_sq = np.bincount(jo, (1.0 - al) ** 2, minlength=m) + np.bincount(jo + 1, al ** 2, minlength=m)
+    w_x = np.bincount(jo, 2.0 * al * (1.0 - al), minlength=m)
+    sb = np.bincount(oth.cols, oth.vals * w_sum[oth.rows], minlength=oth.channels)
+    sbb = float((oth.vals ** 2 * w_sq[oth.rows]).sum() + (w_x[: len(oth.cross)] * oth.cross).sum())
+    # ref side: its non-zeros in the overlapping samples
     sel = ok[ref.rows]
-    rows = ref.rows[sel]
-    cols = ref.cols[sel]
+    rows, cols, va = ref.rows[sel], ref.cols[sel], ref.vals[sel]
     jj = j[rows]
     alpha = (u[rows] - oth.t[jj]) / oth.gap[jj]
     b = (1.0 - alpha) * oth.lookup(jj, cols) + alpha * oth.lookup(jj + 1, cols)
-    sab = float((ref.vals[sel] * b).sum())
-    sa = np.bincount(cols, ref.vals[sel], minlength=ref.channels)
-    cov = sab - float((sa * oth.mean).sum())
-    var_a = float((ref.vals[sel] ** 2).sum()) - float((sa ** 2).sum()) / n
-    var_b = n * float((oth.sq_mean - oth.mean ** 2).sum())
+    sa = np.bincount(cols, va, minlength=ref.channels)
+    cov = float((va * b).sum()) - float((sa * sb).sum()) / n
+    var_a = float((va ** 2).sum()) - float((sa ** 2).sum()) / n
+    var_b = sbb - float((sb ** 2).sum()) / n
     den = np.sqrt(max(var_a, 0.0) * max(var_b, 0.0))
     return cov / den if den > 0 else -1.0
 
@@ -225,7 +235,7 @@ def _search(ref: _Signal, oth: _Signal, levels: tuple[float, ...], min_overlap: 
     if hi < lo:
         raise ValueError("the two recordings do not overlap in time for any allowed offset")
     # start at the coarsest level that still gives the signals enough bins to be told apart
-    usable = [s for s in levels if s <= min(span_r, span_o) / 20.0 or s == min(levels)]
+    usable = [s for s in levels if s <= min(span_r, span_o) / 20.0 and s <= (hi - lo) / 3.0 or s == min(levels)]
     period = max(ref.period, oth.period)
     fine_from = 2.0 * period  # below this, binning is meaningless: interpolate instead
     result = OffsetResult(0.0, -1.0, 1.0)
@@ -252,12 +262,14 @@ def _search(ref: _Signal, oth: _Signal, levels: tuple[float, ...], min_overlap: 
             far = np.abs(taus - best) > 2.5 * s
             second = float(scores[far].max()) if far.any() else -1.0
             result.peak_ratio = float(scores[k] / second) if second > 0 else float("inf")
-        if s == usable[-1] and 0 < k < len(taus) - 1:
-            # sub-step peak: parabola through the best three
-            y0, y1, y2 = scores[k - 1], scores[k], scores[k + 1]
-            den = y0 - 2 * y1 + y2
-            if den < 0:
-                best += float(0.5 * (y0 - y2) / den) * s
+        if s == usable[-1] and len(taus) >= 5:
+            # sub-step peak: least-squares parabola over the peak's neighbourhood (the
+            # finest level's curve is flat at its top and noisy step to step)
+            near = (np.abs(taus - best) <= max(5 * s, 0.5 * (prev_step or s))) & (scores > -1.0)
+            if near.sum() >= 5:
+                c2, c1, _ = np.polyfit(taus[near] - best, scores[near], 2)
+                if c2 < 0:
+                    best += float(np.clip(-c1 / (2 * c2), -0.5 * (prev_step or s), 0.5 * (prev_step or s)))
         result.levels.append((s, best, float(scores[k])))
         result.score = float(scores[k])
         prev_step = s
