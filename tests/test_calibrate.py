@@ -1,0 +1,123 @@
+"""`peopleflow calibrate` on simulated sites with known truth: poses within 3 cm and 0.5 deg,
+clock offsets within 10 ms, for several seeds, poses, offsets, crowd levels and both
+timestamp forms; the command's files and errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+from peopleflow import cli
+from peopleflow.algorithms import icp
+from peopleflow.calibration import CalibrationParams, SensorRecording, calibrate
+from peopleflow.io.calibration_file import (
+    CalibrationFileError,
+    background_dir,
+    load_background,
+    read_calibration,
+)
+from peopleflow.sim import presets, simulate, write_simulation
+
+POS_M, YAW_DEG, TIME_MS = 0.03, 0.5, 10.0
+
+
+def _scenario(name: str, hokuyo_pose=None, **overrides):
+    sc = presets.get(name, **overrides)
+    if hokuyo_pose is not None:
+        sc.sensors = [s if s.id != "hokuyo" else dataclasses.replace(s, x=hokuyo_pose[0], y=hokuyo_pose[1],
+                                                                     yaw=hokuyo_pose[2]) for s in sc.sensors]
+    return sc
+
+
+def _errors(fit: dict, truth: dict) -> tuple[float, float, float]:
+    dt, dyaw = icp.pose_distance((fit["x"], fit["y"], fit["yaw"]), (truth["x"], truth["y"], truth["yaw"]))
+    return dt, math.degrees(dyaw), abs(fit["time_offset_ms"] - truth["time_offset_ms"])
+
+
+def _check(doc: dict, truth: dict, label: str) -> None:
+    assert doc["reference"] == truth["reference"]
+    for sid, t in truth["sensors"].items():
+        pos, yaw, dt = _errors(doc["sensors"][sid], t)
+        print(f"{label} {sid}: position {pos * 100:.2f} cm, yaw {yaw:.3f} deg, time {dt:.2f} ms")
+        assert pos <= POS_M and yaw <= YAW_DEG and dt <= TIME_MS, (label, sid, pos, yaw, dt, doc["sensors"][sid])
+
+
+def _in_memory(sc, duration: float, seed: int) -> tuple[dict, dict]:
+    res = simulate(sc, duration, seed=seed)
+    recs = [SensorRecording.from_scans(s.id, res.scans[s.id]) for s in res.sensors]
+    out = calibrate(recs, CalibrationParams(seed=seed))
+    truth = {"reference": res.sensors[0].id,
+             "sensors": {s.id: {"x": s.x, "y": s.y, "yaw": s.yaw, "time_offset_ms": s.time_offset_ms}
+                         for s in res.sensors}}
+    assert out.motion == "fixed"
+    return out.to_json(), truth
+
+
+def test_hall_in_memory():
+    doc, truth = _in_memory(_scenario("hall"), 60.0, seed=0)
+    _check(doc, truth, "hall seed 0")
+    assert doc["sensors"]["hokuyo"]["icp_rmse_m"] < 0.02
+
+
+def test_command_on_a_written_site_iso_stamps(tmp_path, capsys):
+    sc = _scenario("corridor", time_offsets={"hokuyo": -7321.0})
+    site = write_simulation(simulate(sc, 60.0, seed=1), tmp_path / "site", ts_form="iso")
+    out = tmp_path / "out" / "cal.json"
+    png = tmp_path / "out" / "fig5.png"
+    rc = cli.main(["calibrate", str(site), "--out", str(out), "--plot", str(png)])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "hokuyo" in text and "time_offset" in text
+    doc = json.loads(out.read_text())
+    truth = json.loads((site.parent / "truth" / "calibration.json").read_text())
+    _check(doc, truth, "corridor seed 1 iso")
+    # the contract's keys, readable back
+    cal = read_calibration(out)
+    assert set(cal.sensors) == {"sick", "hokuyo"} and cal.reference == "sick"
+    assert doc["sensors"]["sick"] == {"x": 0.0, "y": 0.0, "yaw": 0.0, "time_offset_ms": 0.0}
+    # background artefacts with their provenance
+    for sid in ("sick", "hokuyo"):
+        model, prov = load_background(background_dir(out) / f"{sid}.npz")
+        assert prov["sensor"] == sid and prov["scans"] > 100 and len(prov["file"]["sha256"]) == 64
+        assert model.mean.dtype == np.float32 and np.isfinite(model.mean).mean() > 0.5
+    assert png.stat().st_size > 20_000
+
+
+def test_command_errors(tmp_path, capsys):
+    assert cli.main(["calibrate", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "c.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nope.toml" in err[0]
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[site]\nname = "x"\n[[sensor]]\nid = "a"\nmodel = "sick_lms1xx"\nsource = "file:missing.csv"\n')
+    assert cli.main(["calibrate", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "missing.csv" in err[0]
+    live = tmp_path / "live.toml"
+    live.write_text('[site]\nname = "x"\n[[sensor]]\nid = "a"\nmodel = "sick_lms1xx"\nsource = "sim"\n')
+    assert cli.main(["calibrate", str(live)]) == 2
+    assert "recorded source" in capsys.readouterr().err
+    broken = tmp_path / "cal.json"
+    broken.write_text('{"reference": "a", "sensors": {"a": {"x": 0, "y": 0, "yaw": "north", "time_offset_ms": 0}}}')
+    with pytest.raises(CalibrationFileError, match="yaw must be a finite number"):
+        read_calibration(broken)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,seed,overrides,pose,ts_form,duration", [
+    ("hall", 1, {"crowd": 0.5}, None, "epoch", 90.0),
+    ("hall", 2, {"crowd": 2.0, "time_offsets": {"hokuyo": 120_000.0}}, None, "iso", 60.0),
+    ("hall", 3, {"time_offsets": {"hokuyo": -4321.0}}, (5.6, -10.0, -math.pi + 0.35), "epoch", 60.0),
+    ("hall", 4, {"crowd": 1.5}, (5.5, -12.0, -math.pi - 0.2), "iso", 60.0),
+    ("corridor", 5, {"crowd": 2.0, "time_offsets": {"hokuyo": 987.0}}, None, "epoch", 60.0),
+])
+def test_simulated_sites(tmp_path, name, seed, overrides, pose, ts_form, duration):
+    sc = _scenario(name, hokuyo_pose=pose, ts_form=ts_form, **overrides)
+    site = write_simulation(simulate(sc, duration, seed=seed), tmp_path / "site", ts_form=ts_form)
+    out = tmp_path / "cal.json"
+    assert cli.main(["calibrate", str(site), "--out", str(out), "--seed", str(seed)]) == 0
+    truth = json.loads((site.parent / "truth" / "calibration.json").read_text())
+    _check(json.loads(out.read_text()), truth, f"{name} seed {seed} {ts_form}")
