@@ -21,6 +21,9 @@ from peopleflow.drivers.common import DriverOptions
 from peopleflow.fake_sensors.sick import FakeSick
 from peopleflow.services.driver import make_client
 
+# Bus and socket tests: fail with a traceback rather than hang a CI run.
+pytestmark = pytest.mark.timeout(120)
+
 
 def test_options_from_the_site_file():
     o = DriverOptions.from_params({"stall_timeout_s": 2, "cluster": 9, "laser": {"intensities": True, "cluster": 2},
@@ -136,3 +139,9 @@ async def test_sensor_killed_mid_scan_and_restarted_nothing_else_lost():
     gap = run.scans[before]["stamp_ns"] - run.scans[before - 1]["stamp_ns"]
     assert gap > 500_000_000
     assert c["damaged"] >= 1 and c["garbage_bytes"] > 0 and c["reconnects"] >= 1 and c["device_epochs"] == 2
+
+
+def test_fake_sensor_command_rejects_a_bad_fault():
+    r = subprocess.run([sys.executable, str(REPO / "tools" / "fake_sensor.py"), "hokuyo", "--port", "0",
+                        "--fault", "meltdown@3"], cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "meltdown@3" in r.stderr and "disconnect" in r.stderr

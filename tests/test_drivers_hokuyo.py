@@ -19,6 +19,9 @@ from peopleflow.fake_sensors.hokuyo import FakeHokuyo
 
 WRAP_MS = 1 << 24
 
+# Bus and socket tests: fail with a traceback rather than hang a CI run.
+pytestmark = pytest.mark.timeout(120)
+
 
 # ------------------------------------------------------------------ codec
 

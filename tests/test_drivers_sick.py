@@ -18,6 +18,9 @@ from peopleflow.fake_sensors.sick import FakeSick
 
 CAPTURE = "sick/20210302_lms111.pcapng.json"
 
+# Bus and socket tests: fail with a traceback rather than hang a CI run.
+pytestmark = pytest.mark.timeout(120)
+
 
 def capture_path():
     return shared_data_path() / CAPTURE
