@@ -159,7 +159,8 @@ async def test_real_capture_every_scan_published_exactly(protocol):
 
 @pytest.mark.parametrize("protocol", ["cola-b", "cola-a"])
 async def test_faults_are_counted_and_recovered_from(protocol):
-    fake = FakeSick(protocol=protocol, rate=50.0, beams=541)
+    # The device's 32-bit microsecond clock wraps (every 71.6 min) 1.5 s into the test.
+    fake = FakeSick(protocol=protocol, rate=50.0, beams=541, start_us=(1 << 32) - 1_500_000)
     async with fake:
         site = site_for(f"tcp://127.0.0.1:{fake.port}", "sick_lms1xx", protocol, {"stall_timeout_s": 0.5})
         async with driver_running(site) as run:
@@ -174,7 +175,9 @@ async def test_faults_are_counted_and_recovered_from(protocol):
         c = run.counters
         assert_stream_sane(run.scans)
         sent = list(fake.stats.sent_ids)
-        got = [m["device_stamp_ns"] // 1000 for m in run.scans]
+        dev = np.array([m["device_stamp_ns"] for m in run.scans], dtype=np.int64)
+        assert dev.max() > (1 << 32) * 1000 and np.all(np.diff(dev) > 0)  # continuous across the wrap
+        got = [int(d // 1000) % (1 << 32) for d in dev]
         # Every intact scan the sensor sent arrived, once, in order; no damaged one was published.
         assert got == sent
         assert fake.stats.damaged_sent == 3  # checksum, truncate, disconnect (half a telegram)
