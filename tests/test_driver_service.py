@@ -51,15 +51,17 @@ async def test_service_command_publishes_status_and_stops_politely(tmp_path, mon
         async with Bus(site, "test", listen=True) as bus:
             scans_sub = bus.subscribe(bus.keys.scan("front"))
             status_sub = bus.subscribe(bus.keys.status("front"))
+            end_sub = bus.subscribe(bus.keys.end("front"))
             proc = subprocess.Popen([sys.executable, "-m", "peopleflow.cli", "service", "front", "--site", str(site_file)],
                                     env=env, cwd=REPO, stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-            scans, status = [], []
+            scans, status, ends = [], [], []
 
             async def collect(sub, out):
                 async for _, m in sub.messages():
                     out.append(m)
 
-            tasks = [asyncio.ensure_future(collect(scans_sub, scans)), asyncio.ensure_future(collect(status_sub, status))]
+            tasks = [asyncio.ensure_future(collect(scans_sub, scans)), asyncio.ensure_future(collect(status_sub, status)),
+                     asyncio.ensure_future(collect(end_sub, ends))]
             try:
                 deadline = time.monotonic() + 30
                 while time.monotonic() < deadline and not (
@@ -85,6 +87,8 @@ async def test_service_command_publishes_status_and_stops_politely(tmp_path, mon
     assert c["connected"] is True and c["scans"] > 0 and c["damaged"] == 0
     assert abs(c["drift_ppm"]) < 1000 and c["jitter_ms"] >= 0 and isinstance(c["offset_ms"], float)
     assert status[-1]["state"] in ("done", "stopped")
+    # The end-of-stream marker names the last scan published.
+    assert [(e["stream"], e["last_seq"]) for e in ends] == [("sensor/front/scan", scans[-1]["seq"])]
     # Polite stop: unsubscribed and stopped measuring before closing.
     cmds = list(fake.stats.commands)
     assert cmds.count("sEN LMDscandata") == 2 and cmds[-1] == "sMN LMCstopmeas"

@@ -24,7 +24,7 @@ import math
 import time
 from typing import Any
 
-from .. import messages
+from .. import graph, messages
 from ..algorithms.clock_sync import ClockSync, Unwrapper
 from ..config import Sensor
 from ..drivers.common import Client, DeviceScan, DriverOptions
@@ -166,4 +166,6 @@ async def main(ctx: ServiceContext, sensor: Sensor) -> int:
         if timer is not None:
             timer.cancel()
         update_counters(force=True)
+    # Stopped on request: tell downstream stages the stream is over, as a replayer does.
+    ctx.end(graph.scan_stream(sensor.id), state["seq"] - 1)
     return 0
