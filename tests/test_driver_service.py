@@ -149,3 +149,25 @@ def test_fake_sensor_command_rejects_a_bad_fault():
     r = subprocess.run([sys.executable, str(REPO / "tools" / "fake_sensor.py"), "hokuyo", "--port", "0",
                         "--fault", "meltdown@3"], cwd=REPO, capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "meltdown@3" in r.stderr and "disconnect" in r.stderr
+
+
+def test_stamper_follows_a_wall_clock_step_at_once():
+    from peopleflow.drivers.common import DeviceScan
+    from peopleflow.services.driver import Stamper
+
+    st = Stamper()
+    wall0, period = 1_700_000_000 * 10**9, 20_000_000
+    out = []
+    for i in range(600):
+        step = 0 if i < 300 else 5 * 10**9  # the wall clock jumps 5 s ahead half-way
+        mono = 10**9 + i * period
+        scan = DeviceScan(host_ns=wall0 + step + mono + 1_000_000, device_ns=i * period,
+                          sync_device_ns=i * period, modulus_ns=(1 << 32) * 1000, angle_min=0.0,
+                          angle_increment=0.01, ranges=np.zeros(3, np.float32), intensities=None,
+                          range_min=0.0, range_max=1.0, scan_time=0.02)
+        out.append(st.stamp(scan, wall_minus_mono=wall0 + step)[0])
+    out = np.array(out)
+    assert np.all(np.diff(out) > 0)
+    # Right after the step the stamps are on the new wall time, not 5 s behind it.
+    assert abs(out[301] - (wall0 + 5 * 10**9 + 10**9 + 301 * period)) < 3_000_000
+    assert st.epochs == 1

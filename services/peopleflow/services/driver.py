@@ -39,25 +39,38 @@ COUNTER_PERIOD_S = 0.5
 
 
 class Stamper:
-    """Unwrap the device counter, keep the clock fit per device epoch, stamp strictly increasing."""
+    """Unwrap the device counter, keep the clock fit per device epoch, stamp strictly increasing.
+
+    The fit runs against the host's monotonic clock, and the result is moved onto the
+    wall clock (epoch ns) with the wall - monotonic difference of the moment: a step of
+    the wall clock (NTP at boot, an operator) then shows at once instead of skewing the
+    fit for a whole window. Stamps stay strictly increasing on the wall clock.
+    """
 
     def __init__(self) -> None:
         self.sync = ClockSync()
         self.unwrapper: Unwrapper | None = None
         self.epochs = 0
+        self._last: int | None = None
 
-    def stamp(self, s: DeviceScan) -> tuple[int, int]:
-        """(stamp_ns on the host clock, continuous device time of the scan in ns)."""
+    def stamp(self, s: DeviceScan, wall_minus_mono: int | None = None) -> tuple[int, int]:
+        """(stamp_ns on the host wall clock, continuous device time of the scan in ns)."""
+        if wall_minus_mono is None:
+            wall_minus_mono = time.time_ns() - time.monotonic_ns()
+        host_mono = s.host_ns - wall_minus_mono
         if self.unwrapper is None or self.unwrapper.modulus != s.modulus_ns:
             self.unwrapper = Unwrapper(s.modulus_ns)
-        sync_dev, new_epoch = self.unwrapper.unwrap(s.sync_device_ns, s.host_ns)
+        sync_dev, new_epoch = self.unwrapper.unwrap(s.sync_device_ns, host_mono)
         if new_epoch:
-            # Device restarted (or first scan): its clock has a new offset. The
-            # monotonic floor of the stamps is kept by ClockSync across resets.
+            # Device restarted (or first scan): its clock has a new offset.
             self.sync.reset()
             self.epochs += 1
         dev = self.unwrapper.follow(s.device_ns)
-        return self.sync.stamp(dev, s.host_ns, sync_device_ns=sync_dev), dev
+        t = self.sync.stamp(dev, host_mono, sync_device_ns=sync_dev) + wall_minus_mono
+        if self._last is not None and t <= self._last:
+            t = self._last + 1
+        self._last = t
+        return t, dev
 
 
 def make_client(sensor: Sensor, options: DriverOptions, on_scan, on_event) -> Client:
