@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 import pytest
-from _calib_synth import Scene, raycast, room, sensor_angles
 
+from _calib_synth import Scene, raycast, room, sensor_angles
 from peopleflow.algorithms import background as bg
 from peopleflow.algorithms import icp
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _calib_synth import Walkers
 
+from _calib_synth import Walkers
 from peopleflow.algorithms import temporal
 
 EPOCH_NS = 1_375_192_800_000 * 1_000_000
