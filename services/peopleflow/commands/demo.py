@@ -73,7 +73,8 @@ class Console:
 
 
 def main(args: argparse.Namespace) -> int:
-    from ..sim import presets, simulate, write_simulation
+    from ..sim import presets
+    from ..sim.writer import write_scenario
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -81,8 +82,7 @@ def main(args: argparse.Namespace) -> int:
 
     print(f"peopleflow demo: simulating {args.duration:.0f} s of the crossroads hall (seed {args.seed}) ...", flush=True)
     t = time.time()
-    result = simulate(presets.get("hall"), args.duration, seed=args.seed)
-    site_path = write_simulation(result, out / "sim")
+    site_path = write_scenario(presets.get("hall"), args.duration, out / "sim", seed=args.seed)
     print(f"  wrote logs, site file and ground truth to {out / 'sim'} in {time.time() - t:.1f} s", flush=True)
     site = load_site(site_path)
 
