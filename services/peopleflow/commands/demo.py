@@ -11,12 +11,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import importlib.util
+import json
 import os
 import time
 from pathlib import Path
 from typing import Any
 
-from .. import graph
+from .. import cli, graph
 from ..bus import ENV_ENDPOINT, free_loopback_endpoint
 from ..config import load_site
 from ..supervisor import RunOptions, Supervisor
@@ -36,8 +37,10 @@ def have(module: str) -> bool:
 class Console:
     """The live view: services coming up, progress, and each event as it happens."""
 
-    def __init__(self, site_services: list[str], sim_duration: float):
+    def __init__(self, site_services: list[str], sim_duration: float, reference: str, reference_rate_hz: float):
         self.expected = site_services
+        self.reference = reference
+        self.reference_scans = int(sim_duration * reference_rate_hz)
         self.up: set[str] = set()
         self.sim_duration = sim_duration
         self.t0_ns: int | None = None
@@ -53,15 +56,17 @@ class Console:
             if name not in self.up and msg["state"] in ("running", "draining", "done"):
                 self.up.add(name)
                 print(f"  service up: {name:<10} ({len(self.up)}/{len(self.expected)})", flush=True)
+            counters = msg.get("counters", {})
             if name == "tracking":
-                self.frames = int(msg.get("counters", {}).get("frames", self.frames))
-                self.tracks = int(msg.get("counters", {}).get("tracks_confirmed", self.tracks))
+                self.frames = int(counters.get("frames", self.frames))
+                self.tracks = int(counters.get("tracks", self.tracks))
             now = time.time()
-            if now - self.last_progress >= 2.0 and name == "fusion":
+            if name == self.reference and now - self.last_progress >= 2.0:
                 self.last_progress = now
-                sim_s = msg.get("counters", {}).get("frame_time_s")
-                shown = f"{float(sim_s):6.1f} / {self.sim_duration:.0f} s simulated" if sim_s is not None else ""
-                print(f"  progress: {shown}  frames={self.frames} tracks={self.tracks} events={self.events}", flush=True)
+                scans = int(counters.get("scans", 0))
+                shown = min(1.0, scans / max(self.reference_scans, 1)) * self.sim_duration
+                print(f"  progress: {shown:5.0f} / {self.sim_duration:.0f} s simulated  frames={self.frames} "
+                      f"tracks now={self.tracks} events={self.events}", flush=True)
         elif kind == "event":
             self.events += 1
             if self.t0_ns is None:
@@ -88,15 +93,14 @@ def main(args: argparse.Namespace) -> int:
 
     ran = ["simulate"]
     if have("peopleflow.commands.calibrate"):
-        from .calibrate import calibrate_site
-
         print("peopleflow demo: calibrating (background models, ICP, temporal alignment) ...", flush=True)
         t = time.time()
-        report = calibrate_site(site, site.calibration_file)
-        for line in report:
-            print(f"  {line}", flush=True)
-        print(f"  calibration written to {site.calibration_file} in {time.time() - t:.1f} s", flush=True)
-        ran.append("calibrate")
+        if cli.main(["calibrate", str(site_path), "--out", str(site.calibration_file),
+                     "--plot", str(out / "calibration.png")]) != 0:
+            print("peopleflow demo: calibration failed; running with the site file's poses", flush=True)
+        else:
+            ran.append("calibrate")
+        print(f"  ({time.time() - t:.1f} s)", flush=True)
     else:
         print("peopleflow demo: calibration is not part of this build; running with the site file's poses", flush=True)
 
@@ -105,7 +109,9 @@ def main(args: argparse.Namespace) -> int:
         print(f"peopleflow demo: stages not in this build yet: {', '.join(missing)}; running what exists", flush=True)
     speed = args.speed
     print(f"peopleflow demo: running the service graph ({'as fast as possible' if speed <= 0 else f'{speed:g}x real time'}) ...", flush=True)
-    console = Console([s.name for s in graph.services(site)], args.duration)
+    truth_cal = json.loads((out / "sim" / "truth" / "calibration.json").read_text())
+    ref_rate = float(truth_cal["sensors"][site.reference.id].get("rate_hz", 25.0))
+    console = Console([s.name for s in graph.services(site)], args.duration, site.reference.id, ref_rate)
     sup = Supervisor(site, RunOptions(out_dir=out, fast=speed <= 0, speed=max(speed, 1.0)), on_event=console)
     t = time.time()
     rc = asyncio.run(sup.run())
@@ -114,12 +120,12 @@ def main(args: argparse.Namespace) -> int:
         print(line, flush=True)
     ran.append("run")
 
-    if have("peopleflow.evaluation") and (out / "tracks.csv").exists():
-        from ..evaluation import evaluate_files
-
+    truth = out / "sim" / "truth"
+    if have("peopleflow.commands.evaluate") and (out / "tracks.csv").exists():
         print("peopleflow demo: scoring against the simulator's ground truth ...", flush=True)
-        for line in evaluate_files(out, out / "sim" / "truth"):
-            print(f"  {line}", flush=True)
+        cli.main(["eval", "--tracks", str(out / "tracks.csv"), "--truth", str(truth / "tracks.csv"),
+                  "--events", str(out / "events.csv"), "--truth-events", str(truth / "events.csv"),
+                  "--detections", str(out / "detections.csv")])
         ran.append("eval")
     outputs = [p.name for p in sorted(out.iterdir()) if p.is_file()]
     print(f"peopleflow demo: ran {', '.join(ran)}; outputs in {out}: {', '.join(outputs)}", flush=True)
