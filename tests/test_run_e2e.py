@@ -140,3 +140,31 @@ async def _kill_tracking_and_watch(site, endpoint: str) -> list[int]:
             return pids
     finally:
         del os.environ["PEOPLEFLOW_BUS"]
+
+
+def test_a_capture_replays_into_the_graph_again(tmp_path):
+    """Any capture can be re-processed: a site whose sources are `mcap:` replays the same scans."""
+    site = simulated_site(tmp_path / "sim", 15.0)
+    first = tmp_path / "first"
+    assert run(site, first, "--fast", "--record-only", timeout=120).returncode == 0
+    replay_site = tmp_path / "replay.toml"
+    replay_site.write_text(
+        '[site]\nname = "replayed"\n'
+        + "".join(f'[[sensor]]\nid = "{s}"\nmodel = "laserscan"\nsource = "mcap:first/capture.mcap"\n'
+                  for s in log_lines(site))
+    )
+    second = tmp_path / "second"
+    r = run(replay_site, second, "--fast", "--record-only", timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+
+    def scans(capture: Path) -> dict[str, list[tuple[int, bytes]]]:
+        out: dict[str, list[tuple[int, bytes]]] = {}
+        with capture.open("rb") as f:
+            for _schema, channel, message in make_reader(f).iter_messages():
+                if channel.topic.endswith("/scan") and channel.message_encoding == "msgpack":
+                    msg = messages.decode(message.data)
+                    out.setdefault(msg["sensor"], []).append((msg["stamp_ns"], msg["ranges"]))
+        return out
+
+    a, b = scans(first / "capture.mcap"), scans(second / "capture.mcap")
+    assert a.keys() == b.keys() and all(a[k] == b[k] for k in a), "stamps and ranges replay unchanged"

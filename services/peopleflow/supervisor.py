@@ -67,12 +67,19 @@ def calibration_offsets(site: Site) -> dict[str, float]:
 
 
 def first_stamp_ns(site: Site, sensor_id: str) -> int | None:
-    from .io.sources import read_sensor
-
+    """The first time stamp of a recorded source (its own clock), to give all replayers one origin."""
     sensor = site.sensor(sensor_id)
-    if sensor.kind not in ("file", "rosbag"):
+    if sensor.kind == "mcap":
+        from .io.capture import read_sensor_scans
+
+        records = read_sensor_scans(sensor.path, sensor.id, report=None)
+    elif sensor.kind in ("file", "rosbag"):
+        from .io.sources import read_sensor
+
+        records = read_sensor(sensor, report=lambda _line: None)
+    else:
         return None
-    for rec in read_sensor(sensor, report=lambda _line: None):
+    for rec in records:
         return rec.stamp_ns
     return None
 
