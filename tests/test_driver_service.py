@@ -29,6 +29,11 @@ def test_options_from_the_site_file():
     o = DriverOptions.from_params({"stall_timeout_s": 2, "cluster": 9, "laser": {"intensities": True, "cluster": 2},
                                    "other": {"cluster": 5}}, "laser")
     assert o.stall_timeout_s == 2.0 and o.intensities is True and o.cluster == 2
+    with pytest.raises(ValueError, match="intensities"):
+        DriverOptions.from_params({"intensities": "yes"}, "laser")
+    site = site_for("tcp://127.0.0.1:1", "hokuyo_utm30lx")
+    with pytest.raises(ValueError, match="3-character"):
+        make_client(site.sensors[0], DriverOptions(intensities=True, two_char=True), print, None)
 
 
 def test_no_live_driver_for_a_generic_model(tmp_path):

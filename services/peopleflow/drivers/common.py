@@ -79,9 +79,15 @@ class DriverOptions:
             merged.update(own)
         known = {f for f in cls.__dataclass_fields__ if f != "extra"}
         kwargs: dict[str, Any] = {}
+        defaults = cls()
         for k, v in merged.items():
             if k in known:
-                kwargs[k] = type(getattr(cls(), k))(v)
+                want = type(getattr(defaults, k))
+                # TOML has real booleans and numbers; refuse anything that would need guessing.
+                ok = isinstance(v, bool) if want is bool else (isinstance(v, int | float) and not isinstance(v, bool))
+                if not ok or (want is int and isinstance(v, float) and not v.is_integer()):
+                    raise ValueError(f"[driver] {k} = {v!r}: expected {want.__name__}")
+                kwargs[k] = want(v)
         return cls(**kwargs, extra={k: v for k, v in merged.items() if k not in known})
 
 

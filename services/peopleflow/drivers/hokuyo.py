@@ -32,6 +32,11 @@ class HokuyoClient(Client):
 
     def __init__(self, connect, on_scan, on_event=None, options=None):
         super().__init__(connect, on_scan, on_event, options)
+        o = self.options
+        if o.intensities and o.two_char:
+            raise ValueError("Hokuyo: intensities need the 3-character encoding (ME); drop two_char")
+        if o.cluster < 1 or o.cluster > 99:
+            raise ValueError(f"Hokuyo: cluster {o.cluster}: expected 1..99")
         self._framer = scip.ScipFramer()
         self.params = scip.Params()
         self.request: scip.ScanRequest | None = None

@@ -36,6 +36,9 @@ class SickClient(Client):
             raise ValueError(f"unknown SICK protocol {protocol!r}")
         self.protocol = protocol
         self.binary = protocol == "cola-b"
+        o = self.options
+        if (o.scan_frequency_hz > 0) != (o.resolution_deg > 0):
+            raise ValueError("SICK: set scan_frequency_hz and resolution_deg together (e.g. 50 and 0.5)")
         self.range_max = range_max
         self.expected_period_s = 0.02
         self._framer: cola.ColaBFramer | cola.ColaAFramer = cola.make_framer(self.binary)

@@ -93,7 +93,6 @@ def make_client(sensor: Sensor, options: DriverOptions, on_scan, on_event) -> Cl
 
 
 async def main(ctx: ServiceContext, sensor: Sensor) -> int:
-    options = DriverOptions.from_params(ctx.site.params("driver"), sensor.id)
     pub = ctx.bus.publisher(ctx.keys.scan(sensor.id), reliable=False)
     stamper = Stamper()
     state: dict[str, Any] = {"seq": 0, "last_counters": 0.0}
@@ -152,6 +151,7 @@ async def main(ctx: ServiceContext, sensor: Sensor) -> int:
         update_counters(force=True)
 
     try:
+        options = DriverOptions.from_params(ctx.site.params("driver"), sensor.id)
         client = make_client(sensor, options, on_scan, on_event)
     except ValueError as e:
         ctx.report(f"{ctx.site.path or ctx.site.name}: {e}")
