@@ -183,3 +183,32 @@ async def test_faults_are_counted_and_recovered_from(protocol):
         assert fake.stats.damaged_sent == 3  # checksum, truncate, disconnect (half a telegram)
         assert c["damaged"] >= 3 and c["reconnects"] >= 2 and c["stalls"] >= 1
         assert c["scans"] == len(run.scans)
+
+
+@pytest.mark.parametrize("protocol", ["cola-b", "cola-a"])
+async def test_configures_frequency_resolution_and_rssi_when_the_site_asks(protocol):
+    from peopleflow.drivers.common import DriverOptions
+    from peopleflow.drivers.sick import SickClient
+    from peopleflow.drivers.transport import connector
+
+    fake = FakeSick(protocol=protocol, rate=50.0, beams=541)
+    scans = []
+    opts = DriverOptions(scan_frequency_hz=25.0, resolution_deg=0.25, intensities=True)
+    async with fake:
+        client = SickClient(connector("tcp", "127.0.0.1", fake.port), scans.append, None, opts, protocol=protocol)
+        stop = asyncio.Event()
+        task = asyncio.ensure_future(client.run(stop))
+        for _ in range(300):
+            if len(scans) >= 3:
+                break
+            await asyncio.sleep(0.01)
+        stop.set()
+        await asyncio.wait_for(task, 5.0)
+    assert len(scans) >= 3
+    s = scans[-1]
+    assert s.ranges.size == 1081 and math.degrees(s.angle_increment) == pytest.approx(0.25)
+    assert math.degrees(s.angle_min) == pytest.approx(-135.0) and s.scan_time == pytest.approx(0.04)
+    assert s.intensities is not None and s.intensities.size == 1081
+    cmds = list(fake.stats.commands)
+    assert cmds.index("sMN mLMPsetscancfg") < cmds.index("sEN LMDscandata")
+    assert "sWN LMDscandatacfg" in cmds and client.stats.device.startswith("LMS1xx")
