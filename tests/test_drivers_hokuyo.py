@@ -97,7 +97,7 @@ async def test_timestamp_wrap_exact_values_and_faults():
         site = site_for(f"tcp://127.0.0.1:{fake.port}", "hokuyo_utm30lx", driver_params={"stall_timeout_s": 0.5})
         async with driver_running(site) as run:
             await run.wait_for(lambda: len(run.scans) >= 80, 10, "scans across the wrap")
-            for kind in ("checksum", "garbage", "truncate", "disconnect"):
+            for kind in ("checksum", "garbage", "truncate", "disconnect", "powercycle"):
                 n = len(run.scans)
                 fake.inject(kind)
                 await run.wait_for(lambda n=n: len(run.scans) >= n + 8, 10, f"scans after {kind}")
@@ -108,13 +108,15 @@ async def test_timestamp_wrap_exact_values_and_faults():
     dev = np.array([m["device_stamp_ns"] for m in run.scans], dtype=np.int64)
     raw_ms = [int(d // 1_000_000) % WRAP_MS for d in dev]
     # Across the wrap the device time stays continuous (no 4.66 h jump back) ...
-    bad = np.nonzero(np.diff(dev) <= 0)[0]
-    assert bad.size == 0, [(i, raw_ms[i - 2 : i + 3], list(fake.stats.sent_ids)[i - 2 : i + 3]) for i in bad]
-    assert dev.max() > WRAP_MS * 1_000_000
-    assert np.diff(dev).max() < 1_000_000_000  # the reconnect gap, nothing like a wrap
+    # The power cycle restarts the device clock at 0: exactly one step back, at the end.
+    back = np.nonzero(np.diff(dev) <= 0)[0]
+    assert back.size == 1 and dev[back[0] + 1] < 1_000_000_000 and c["device_epochs"] == 2
+    before = dev[: back[0] + 1]
+    assert before.max() > WRAP_MS * 1_000_000  # went past the wrap ...
+    assert np.diff(before).max() < 1_000_000_000  # ... continuously (the reconnect gap, not 4.66 h)
     # ... and the host stamps step with it.
-    st = np.diff([m["stamp_ns"] for m in run.scans])
-    assert np.median(np.abs(st - np.diff(dev))) < 5_000_000
+    st = np.diff([m["stamp_ns"] for m in run.scans])[: back[0]]
+    assert np.median(np.abs(st - np.diff(before))) < 5_000_000
     # Exactly the intact scans the sensor sent, in order, with their exact values.
     sent = list(fake.stats.sent_ids)
     assert raw_ms == sent, ([x for x in sent if x not in raw_ms], fake.stats, c)
@@ -125,7 +127,7 @@ async def test_timestamp_wrap_exact_values_and_faults():
     assert math.degrees(first["angle_min"]) == pytest.approx(-135.0)
     assert math.degrees(first["angle_increment"]) == pytest.approx(0.25)
     assert first["range_min"] == pytest.approx(0.023) and first["range_max"] == pytest.approx(60.0)
-    assert c["damaged"] >= 3 and c["reconnects"] >= 1 and c["garbage_bytes"] > 0
+    assert c["damaged"] >= 3 and c["reconnects"] >= 2 and c["garbage_bytes"] > 0
     assert "QT" in fake.stats.commands and "PP" in fake.stats.commands
 
 
