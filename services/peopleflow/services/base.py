@@ -78,6 +78,7 @@ class ServiceContext:
         self.publish_status()
 
     def publish_status(self) -> None:
+        self.counters["cpu_s"] = round(time.process_time(), 3)
         msg = messages.make(
             "status", self.name, self._status_seq, time.time_ns(),
             service=self.name, state=self.state, message=self.message,
