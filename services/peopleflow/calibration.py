@@ -232,7 +232,7 @@ def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.Backg
     fa = foreground_points(ref, m_ref, (0.0, 0.0, 0.0), params)
     use_fg = params.use_foreground == "always" or (
         params.use_foreground == "auto" and (res.overlap < 0.3 or any(w.startswith("ambiguous") for w in warnings)))
-    rivals = [a[0] for a in res.alternatives if a[1] > 0.05][:6]
+    rivals = [a[0] for a in res.alternatives if a[1] > 0.05][:10]
     if rivals and rel_guess is None:
         # several poses fit the walls about as well (long halls, corridors, symmetric
         # rooms): the people decide, since only the true pose makes both sensors see
@@ -247,12 +247,12 @@ def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.Backg
                                                 max_offset_s=params.max_offset_s, levels=(60.0, 10.0, 1.0, 0.1))
             except ValueError:
                 continue
-            score = tr.score if tr.cells >= 5 else 0.0
+            score = tr.score if tr.cells >= 5 and tr.peak_ratio > 1.3 else 0.0
             if cand is pose:
                 first = score
             if best is None or score > best[1]:
                 best = (cand, score)
-        if best is not None and best[0] is not pose and best[1] > 1.5 * max(first, 0.02):
+        if best is not None and best[0] is not pose and best[1] > max(1.5 * first, 0.15):
             res = icp.align(pa, pb, init=best[0], ref_view=_views(m_ref), mov_view=_views(m_oth),
                             seed=params.seed, tune=params.tune)
             pose = res.pose
@@ -334,13 +334,13 @@ def ego_motion(rec: SensorRecording, mask: np.ndarray | None = None, keep: float
     ts, w, v = [], [], []
     incs = np.zeros((len(rec.stamps_ns), 3))
     for i in range(len(rec.stamps_ns)):
-        pts = icp.voxel_downsample(_scan_points(rec.ranges[i], ang, mask), 0.06)
+        pts = icp.voxel_downsample(_scan_points(rec.ranges[i], ang, mask), 0.1)
         if len(pts) < 20:
             prev_ref = None
             continue
         if prev_ref is not None:
             dt = (rec.stamps_ns[i] - rec.stamps_ns[i - 1]) / 1e9
-            r = icp.trimmed_icp(prev_ref, pts, pose, keep=keep, max_dist=0.5, max_iter=25)
+            r = icp.trimmed_icp(prev_ref, pts, pose, keep=keep, max_dist=0.5, max_iter=15, tol=1e-5)
             pose = r.pose
             incs[i] = pose
             if dt > 0:
@@ -499,7 +499,7 @@ def _calibrate_moving(ref: SensorRecording, oth: SensorRecording, m_ref: bg.Back
         if pose is None:
             # no guess: global search on a few pairs, the pose most pairs agree with wins
             cands = [icp.align(pr.ref.points, pr.mov, seed=params.seed, tune=False).pose
-                     for pr in pairs[:: max(1, len(pairs) // 4)][:4]]
+                     for pr in pairs[:: max(1, len(pairs) // 2)][:2]]
             scores = [np.mean([icp.overlap_fraction(pr.ref, pr.mov, icp.compose(pr.motion, c)) for pr in pairs])
                       for c in cands]
             pose = cands[int(np.argmax(scores))]

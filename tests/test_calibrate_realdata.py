@@ -1,0 +1,101 @@
+"""Calibration on real data: negative_2.bag, three lasers on one moving platform.
+
+The left-to-right pose is recovered from simultaneous scans (no background model: the
+platform moves) and compared with the nominal mounting from the robot's URDF
+(../shared/data/README.md); a known shift of one stream's stamps is recovered within
+one scan period.
+
+About the yaw: the URDF's left-to-right yaw is -83.35 deg, while the scans themselves say
+about -87 deg (every straight wall seen by both lasers, fitted alone, gives -86.4 to
+-87.7 deg). The nominal values are "not a measured ground truth"; the test therefore
+checks the position against the nominal (10 cm), the yaw against the nominal with a
+4.5 deg tolerance, and that the recovered pose explains the scans better than the
+nominal one does.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from peopleflow import cli
+from peopleflow.algorithms import icp
+from peopleflow.calibration import CalibrationParams, calibrate
+from peopleflow.commands.calibrate import load_recordings
+from peopleflow.config import load_site
+
+pytestmark = [pytest.mark.realdata, pytest.mark.slow]
+
+NOMINAL = {"left": (0.842117, 0.229516, 0.669357), "right": (0.862, -0.232019, -0.785398)}
+REL_NOMINAL = icp.compose(icp.invert(NOMINAL["left"]), NOMINAL["right"])
+
+
+@pytest.fixture
+def bag_site(shared_data, tmp_path):
+    bag = shared_data / "leg_tracker" / "negative_2.bag"
+    if not bag.exists():
+        pytest.skip(f"{bag} not present")
+    site = tmp_path / "site.toml"
+    site.write_text(f'[site]\nname = "neg2"\n'
+                    f'[[sensor]]\nid = "left"\nmodel = "laserscan"\nsource = "rosbag:{bag}"\ntopic = "/left_scan"\n'
+                    f'[[sensor]]\nid = "right"\nmodel = "laserscan"\nsource = "rosbag:{bag}"\ntopic = "/right_scan"\n')
+    return site
+
+
+def _still_pair_residual(recs, pose) -> float:
+    """Median trimmed point-to-line residual of the right scans on the nearest left scans
+    while the platform stands still (the scans hardly change), for a given pose."""
+    left, right = recs
+    res = []
+    ang_l, ang_r = left.angles, right.angles
+    for i in range(1, len(left.stamps_ns)):
+        a, b = left.ranges[i], left.ranges[i - 1]
+        with np.errstate(invalid="ignore"):
+            if np.nanmedian(np.abs(a - b)) > 0.005:
+                continue  # moving
+        j = int(np.argmin(np.abs(right.stamps_ns - left.stamps_ns[i])))
+        pa = np.column_stack([a * np.cos(ang_l), a * np.sin(ang_l)])[np.isfinite(a)]
+        rb = right.ranges[j]
+        pb = np.column_stack([rb * np.cos(ang_r), rb * np.sin(ang_r)])[np.isfinite(rb)]
+        ref = icp.Reference.of(pa)
+        q = icp.transform(pb, pose)
+        d, k = ref.tree.query(q, distance_upper_bound=0.5)
+        ok = np.isfinite(d)
+        r = np.abs((ref.normals[k[ok]] * (q[ok] - ref.points[k[ok]])).sum(axis=1))
+        res.append(np.sort(r)[: int(0.5 * len(r))].mean())
+    assert len(res) >= 10, "the bag should have still stretches"
+    return float(np.median(res))
+
+
+def test_left_to_right_pose_from_the_bag(bag_site, tmp_path, capsys):
+    out = tmp_path / "cal.json"
+    png = tmp_path / "cal.png"
+    assert cli.main(["calibrate", str(bag_site), "--out", str(out), "--plot", str(png)]) == 0
+    print(capsys.readouterr().out)
+    doc = json.loads(out.read_text())
+    assert doc["motion"] == "moving" and doc["reference"] == "left"
+    r = doc["sensors"]["right"]
+    found = (r["x"], r["y"], r["yaw"])
+    dpos, dyaw = icp.pose_distance(found, REL_NOMINAL)
+    print(f"left->right: found {found}, nominal {REL_NOMINAL}: {dpos * 100:.1f} cm, {math.degrees(dyaw):.2f} deg")
+    assert dpos <= 0.10
+    assert math.degrees(dyaw) <= 4.5
+    recs, _ = load_recordings(load_site(bag_site))
+    assert _still_pair_residual(recs, found) < _still_pair_residual(recs, REL_NOMINAL)
+    assert png.stat().st_size > 10_000
+
+
+def test_shifted_stamps_are_recovered_within_one_scan_period(bag_site):
+    recs, _ = load_recordings(load_site(bag_site))
+    period_ms = recs[1].period_s * 1e3
+    base = calibrate(recs, CalibrationParams(motion="moving")).sensors["right"].time_offset_ms
+    shift_ms = 2500.0
+    recs[1].stamps_ns = recs[1].stamps_ns - int(shift_ms * 1e6)  # right's clock now 2.5 s behind
+    got = calibrate(recs, CalibrationParams(motion="moving")).sensors["right"].time_offset_ms
+    print(f"offset unshifted {base:.1f} ms, shifted {got:.1f} ms, scan period {period_ms:.1f} ms")
+    assert abs(base) < period_ms  # one host recorded both: their clocks agree
+    assert abs(got - shift_ms) < period_ms
+    assert abs((got - base) - shift_ms) < 5.0  # and the estimate itself is stable to a few ms
