@@ -54,8 +54,9 @@ def site_for(source: str, model: str, protocol: str = "cola-a", driver_params: d
         "site": {"name": unique_site_name("drv")},
         "sensor": [{"id": "laser", "model": model, "source": source, "protocol": protocol}],
     }
-    if driver_params:
-        raw["driver"] = driver_params
+    # Reliable scans in tests: the assertions are about what the driver publishes, and a
+    # best-effort publisher may legitimately drop on a host loaded by parallel test runs.
+    raw["driver"] = {"reliable": True, **(driver_params or {})}
     return parse_site(raw, None)
 
 

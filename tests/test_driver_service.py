@@ -44,11 +44,13 @@ def test_no_live_driver_for_a_generic_model(tmp_path):
 
 async def test_service_command_publishes_status_and_stops_politely(tmp_path, monkeypatch):
     fake = FakeSick(protocol="cola-a", rate=50.0, beams=541)
+    fake.streaming_allowed.clear()  # until the driver's bus session has our subscriptions
     async with fake:
         site_file = tmp_path / "site.toml"
         site_file.write_text(
             f'[site]\nname = "{unique_site_name("svc")}"\n\n[[sensor]]\nid = "front"\nmodel = "sick_lms1xx"\n'
-            f'source = "tcp://127.0.0.1:{fake.port}"\nprotocol = "cola-a"\n', encoding="utf-8")
+            f'source = "tcp://127.0.0.1:{fake.port}"\nprotocol = "cola-a"\n\n[driver]\nreliable = true\n',
+            encoding="utf-8")
         site = load_site(site_file)
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         env = isolated_env(endpoint)
@@ -68,6 +70,9 @@ async def test_service_command_publishes_status_and_stops_politely(tmp_path, mon
             tasks = [asyncio.ensure_future(collect(scans_sub, scans)), asyncio.ensure_future(collect(status_sub, status)),
                      asyncio.ensure_future(collect(end_sub, ends))]
             try:
+                assert not await bus.wait_for_services(["front"], timeout=30)
+                await asyncio.sleep(0.3)
+                fake.streaming_allowed.set()
                 deadline = time.monotonic() + 30
                 while time.monotonic() < deadline and not (
                         len(scans) >= 60 and any("jitter_ms" in s.get("counters", {}) for s in status)):
@@ -99,24 +104,28 @@ async def test_service_command_publishes_status_and_stops_politely(tmp_path, mon
     assert cmds.count("sEN LMDscandata") == 2 and cmds[-1] == "sMN LMCstopmeas"
 
 
-def start_fake_process(port: int, *faults: str) -> subprocess.Popen:
+def start_fake_process(port: int, *signal_faults: str) -> subprocess.Popen:
     args = [sys.executable, str(REPO / "tools" / "fake_sensor.py"), "sick", "--port", str(port),
             "--protocol", "cola-b", "--rate", "50"]
-    for f in faults:
-        args += ["--fault", f]
+    for f in signal_faults:
+        args += ["--signal-fault", f]
     return subprocess.Popen(args, cwd=REPO, env=dict(os.environ, PYTHONUNBUFFERED="1"), stdin=subprocess.DEVNULL,
                             stdout=subprocess.PIPE, text=True)
 
 
 async def test_sensor_killed_mid_scan_and_restarted_nothing_else_lost():
     port = free_port()
-    fake = start_fake_process(port, "garbage@1.0", "kill@2.0")
+    fake = start_fake_process(port, "garbage", "kill")  # on the 1st and 2nd SIGUSR1
     fake2 = None
     try:
         assert "listening" in await asyncio.to_thread(fake.stdout.readline)
         site = site_for(f"tcp://127.0.0.1:{port}", "sick_lms1xx", "cola-b",
                         {"backoff_min_s": 0.1, "backoff_max_s": 0.4})
         async with driver_running(site) as run:
+            await run.wait_for(lambda: len(run.scans) >= 20, 20, "scans before the garbage")
+            fake.send_signal(signal.SIGUSR1)
+            await run.wait_for(lambda: len(run.scans) >= 40, 20, "scans before the kill")
+            fake.send_signal(signal.SIGUSR1)
             rc = await asyncio.to_thread(fake.wait, 20)
             assert rc == 3  # the fake died half-way through a telegram
             await asyncio.sleep(0.4)  # what it sent before dying reaches the bus

@@ -34,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pty", action="store_true", help="hokuyo: also serve on a pseudo-terminal (printed), like a USB-ACM device")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@SECONDS",
                    help=f"inject a fault at that time after start; KIND: {', '.join(FAULTS)}")
+    p.add_argument("--signal-fault", action="append", default=[], metavar="KIND", choices=FAULTS,
+                   help="inject this fault when the process gets SIGUSR1 (repeat: one per signal, in order; "
+                        "the last one repeats)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -82,6 +85,14 @@ async def _serve(args: argparse.Namespace, faults) -> int:
     if args.pty and args.sensor == "hokuyo":
         where += f" and serial://{server.open_pty()}"
     print(f"fake {args.sensor} listening on {where}", flush=True)
+    on_signal = list(args.signal_fault)
+
+    def signalled() -> None:
+        if on_signal:
+            server.inject(on_signal.pop(0) if len(on_signal) > 1 else on_signal[0])
+
+    if on_signal:
+        loop.add_signal_handler(signal.SIGUSR1, signalled)
     tasks = [asyncio.ensure_future(server.run_faults(faults))] if faults else []
     try:
         await stop.wait()

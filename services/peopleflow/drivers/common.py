@@ -69,6 +69,9 @@ class DriverOptions:
     cluster: int = 1
     two_char: bool = False
     baudrate: int = 115200
+    # Bus QoS of the scans: best effort by default (live path, lowest latency: under
+    # congestion the oldest are dropped); true makes the publisher block instead.
+    reliable: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod

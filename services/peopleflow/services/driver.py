@@ -12,6 +12,7 @@ Optional settings, in the site file:
 
     [driver]            # defaults for every live sensor
     stall_timeout_s = 2.0
+    reliable = false    # scans best effort (default): lowest latency, dropped under congestion
     [driver.hokuyo]     # one sensor (its id)
     intensities = true
     cluster = 1
@@ -93,7 +94,6 @@ def make_client(sensor: Sensor, options: DriverOptions, on_scan, on_event) -> Cl
 
 
 async def main(ctx: ServiceContext, sensor: Sensor) -> int:
-    pub = ctx.bus.publisher(ctx.keys.scan(sensor.id), reliable=False)
     stamper = Stamper()
     state: dict[str, Any] = {"seq": 0, "last_counters": 0.0}
     client: Client
@@ -153,6 +153,7 @@ async def main(ctx: ServiceContext, sensor: Sensor) -> int:
     try:
         options = DriverOptions.from_params(ctx.site.params("driver"), sensor.id)
         client = make_client(sensor, options, on_scan, on_event)
+        pub = ctx.bus.publisher(ctx.keys.scan(sensor.id), reliable=options.reliable)
     except ValueError as e:
         ctx.report(f"{ctx.site.path or ctx.site.name}: {e}")
         ctx.set_state("error", str(e))
