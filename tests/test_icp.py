@@ -61,6 +61,17 @@ def test_initial_guess_is_used():
     assert dt < 0.01 and math.degrees(dyaw) < 0.1
 
 
+def test_a_rough_guess_is_enough():
+    sc = room()
+    pa, pb = (2.0, 3.0, 0.3), (16.5, 8.2, 2.6)
+    ma, mb = _model(sc, pa, SICK), _model(sc, pb, HOK, seed=1)
+    truth = icp.compose(icp.invert(pa), pb)
+    guess = (truth[0] - 1.5, truth[1] + 1.0, truth[2] - math.radians(25))  # a hand-measured pose
+    res = icp.align(ma.points(), mb.points(), init=guess, ref_view=_view(ma), mov_view=_view(mb), tune=False)
+    dt, dyaw = icp.pose_distance(res.pose, truth)
+    assert dt < 0.01 and math.degrees(dyaw) < 0.1
+
+
 def test_symmetric_room_is_reported_ambiguous():
     sc = Scene(segments=[(0, 0, 12, 0), (12, 0, 12, 6), (12, 6, 0, 6), (0, 6, 0, 0)])  # plain rectangle
     pa, pb = (6.0, 3.0, 0.0), (6.0, 3.0, math.pi / 2)  # both in the middle: mirror poses fit alike

@@ -253,7 +253,7 @@ def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.Backg
             if best is None or score > best[1]:
                 best = (cand, score)
         if best is not None and best[0] is not pose and best[1] > max(1.5 * first, 0.15):
-            res = icp.align(pa, pb, init=best[0], ref_view=_views(m_ref), mov_view=_views(m_oth),
+            res = icp.align(pa, pb, init=best[0], search_near_init=False, ref_view=_views(m_ref), mov_view=_views(m_oth),
                             seed=params.seed, tune=params.tune)
             pose = res.pose
             warnings = [w for w in warnings if not w.startswith("ambiguous")] + [

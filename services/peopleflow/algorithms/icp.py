@@ -282,7 +282,7 @@ def global_candidates(
     top_k: int = 6,
     sigma_cells: float = 1.0,
     max_cells: int = 700,
-    per_yaw_peaks: int = 4,
+    per_yaw_peaks: int = 8,
 ) -> list[Candidate]:
     """Best distinct poses from an exhaustive yaw x translation correlation search."""
     ref = voxel_downsample(ref_points, cell)
@@ -437,11 +437,16 @@ def align(
     ambiguity_ratio: float = 0.9,
     cell: float = 0.2,
     yaw_step_deg: float = 2.0,
-    top_k: int = 10,
+    top_k: int = 16,
+    search_near_init: bool = True,
+    near_init_m: float = 3.0,
+    near_init_deg: float = 45.0,
 ) -> AlignResult:
     """Pose of the moving set in the reference frame (both sets in their sensors' frames).
 
-    No initial guess needed; `init` is used as the (only) starting point when given.
+    No initial guess needed; `init`, when given, is a starting point together with the
+    global search's candidates within near_init_m / near_init_deg of it (none with
+    search_near_init=False).
     ref_view / mov_view (each sensor's own polar view) enable the free-space check that
     rejects mirror solutions.
     """
@@ -451,7 +456,15 @@ def align(
     if len(mov) < 3:
         raise ValueError(f"moving point set too small ({len(mov)} points)")
     if init is not None:
-        starts = [Candidate((float(init[0]), float(init[1]), float(init[2])), 0.0)]
+        guess = (float(init[0]), float(init[1]), float(init[2]))
+        starts = [Candidate(guess, 0.0)]
+        if search_near_init:
+            # a rough guess (a hand-measured pose) may be out of ICP's reach: the global
+            # search's candidates near it join in, the far ones (mirror poses) do not
+            for c in global_candidates(ref.points, mov, cell=cell, yaw_step_deg=yaw_step_deg, top_k=top_k):
+                dt, dy = pose_distance(c.pose, guess)
+                if dt <= near_init_m and dy <= math.radians(near_init_deg):
+                    starts.append(c)
     else:
         starts = global_candidates(ref.points, mov, cell=cell, yaw_step_deg=yaw_step_deg, top_k=top_k)
     mov_normals, _ = line_normals(mov)
