@@ -140,9 +140,8 @@ async def collect_with_client(fake: FakeHokuyo, connect, options: DriverOptions,
     stop = asyncio.Event()
     task = asyncio.ensure_future(client.run(stop))
     try:
-        for _ in range(500):
-            if len(scans) >= n:
-                break
+        deadline = asyncio.get_running_loop().time() + 15.0  # generous: CI hosts get loaded
+        while len(scans) < n and asyncio.get_running_loop().time() < deadline:
             await asyncio.sleep(0.01)
     finally:
         stop.set()

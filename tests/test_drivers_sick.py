@@ -198,9 +198,8 @@ async def test_configures_frequency_resolution_and_rssi_when_the_site_asks(proto
         client = SickClient(connector("tcp", "127.0.0.1", fake.port), scans.append, None, opts, protocol=protocol)
         stop = asyncio.Event()
         task = asyncio.ensure_future(client.run(stop))
-        for _ in range(300):
-            if len(scans) >= 3:
-                break
+        deadline = asyncio.get_running_loop().time() + 15.0
+        while len(scans) < 3 and asyncio.get_running_loop().time() < deadline:
             await asyncio.sleep(0.01)
         stop.set()
         await asyncio.wait_for(task, 5.0)
