@@ -10,6 +10,7 @@ re-synchronises on the next frame.
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 from . import sick_cola as cola
@@ -42,7 +43,6 @@ class SickClient(Client):
         self.range_max = range_max
         self.expected_period_s = 0.02
         self._framer: cola.ColaBFramer | cola.ColaAFramer = cola.make_framer(self.binary)
-        self._streaming = False
 
     # -- helpers ------------------------------------------------------------
 
@@ -123,7 +123,6 @@ class SickClient(Client):
     async def _session(self, t: Transport) -> None:
         self._framer = cola.make_framer(self.binary)
         self._seen_damaged = self._seen_garbage = 0
-        self._streaming = False
         o = self.options
 
         r = await self._request(t, "sMN", "SetAccessMode", [("B", cola.LOGIN_LEVEL), ("I", cola.LOGIN_PASSWORD)])
@@ -139,7 +138,7 @@ class SickClient(Client):
         self.stats.device = "; ".join(x for x in ident if x)
         r = await self._request(t, "sRN", "SCdevicestate", optional=True)
         if r is not None:
-            with _suppress_cola():
+            with contextlib.suppress(cola.ColaError):
                 state = {0: "busy", 1: "ready", 2: "error"}.get(r.ints("B")[0], "unknown")
                 if state != "ready":
                     self.stats.device_status = f"device state {state}"
@@ -158,7 +157,6 @@ class SickClient(Client):
         await self._request(t, "sMN", "LMCstartmeas", optional=True)
         await self._request(t, "sMN", "Run", optional=True)
         await self._request(t, "sEN", "LMDscandata", [("B", 1)])
-        self._streaming = True
         self._stream_start = time.monotonic()
         self._on_event("streaming", t.name)
 
@@ -173,7 +171,7 @@ class SickClient(Client):
             self._framer.feed(data)
 
     async def _goodbye(self, t: Transport) -> None:
-        # Unsubscribe and stop measuring, as the device was found; answers are not awaited.
+        # Unsubscribe and stop the measurement we started; answers are not awaited.
         await self._send(t, "sEN", "LMDscandata", [("B", 0)])
         await self._send(t, "sMN", "LMCstopmeas")
 
@@ -181,14 +179,6 @@ class SickClient(Client):
         partial = self._framer.pending_telegram()
         self._framer.clear()
         return partial
-
-
-class _suppress_cola:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, et, ev, tb):
-        return et is not None and issubclass(et, cola.ColaError)
 
 
 def _printable(text: str) -> str:

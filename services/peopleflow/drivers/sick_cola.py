@@ -272,27 +272,6 @@ def command(method: str, name: str, args: Sequence[Arg] = (), binary: bool = Fal
     return frame(head, binary)
 
 
-def login(binary: bool) -> bytes:
-    return command("sMN", "SetAccessMode", [("B", LOGIN_LEVEL), ("I", LOGIN_PASSWORD)], binary)
-
-
-def set_scan_config(frequency_hz: float, resolution_deg: float, start_deg: float, stop_deg: float,
-                    binary: bool) -> bytes:
-    """mLMPsetscancfg: frequency (1/100 Hz), sectors, resolution, start, stop (1/10000 deg, SICK angles)."""
-    return command("sMN", "mLMPsetscancfg", [
-        ("I", round(frequency_hz * 100)), ("h", 1), ("I", round(resolution_deg * 10000)),
-        ("i", round(start_deg * 10000)), ("i", round(stop_deg * 10000)),
-    ], binary)
-
-
-def scandata_config(intensities: bool, timestamp: bool, binary: bool) -> bytes:
-    """LMDscandatacfg: channel 1 distances, RSSI on/off, 16-bit resolution, no encoder, time on/off, every scan."""
-    return command("sWN", "LMDscandatacfg", [
-        ("B", 1), ("B", 0), ("B", 1 if intensities else 0), ("B", 1), ("B", 0), ("H", 0),
-        ("B", 0), ("B", 0), ("B", 0), ("B", 1 if timestamp else 0), ("h", 1),
-    ], binary)
-
-
 @dataclass(frozen=True)
 class Reply:
     """A decoded non-scan telegram: method ("sAN", "sRA", "sFA", ...), name, and the rest
