@@ -39,7 +39,7 @@ def test_foreground_offset_coarse_to_fine(offset_s, seed):
     res = temporal.foreground_offset(fa, fb)
     assert abs(res.offset_s - offset_s) < 0.010, res.levels
     assert res.score > 0.3 and res.peak_ratio > 1.5 and not res.warnings
-    steps = [lv[0] for lv in res.levels]
+    steps = [lv[0] for lv in res.levels if lv[0] > 0]  # step 0: the final parabola fit
     assert steps == sorted(steps, reverse=True) and steps[-1] == 0.001  # coarse to fine, down to 1 ms
 
 

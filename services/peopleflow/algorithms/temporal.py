@@ -42,7 +42,7 @@ class OffsetResult:
     offset_s: float  # t_ref = t_other + offset_s
     score: float  # correlation at the offset (0..1)
     peak_ratio: float  # best / best outside the main peak at the first level (>1: distinct)
-    levels: list[tuple[float, float, float]] = field(default_factory=list)  # (step s, offset s, score)
+    levels: list[tuple[float, float, float]] = field(default_factory=list)  # (step s, offset s, score); step 0 = peak fit
     cells: int = 0
     warnings: list[str] = field(default_factory=list)
 
@@ -262,17 +262,22 @@ def _search(ref: _Signal, oth: _Signal, levels: tuple[float, ...], min_overlap: 
             far = np.abs(taus - best) > 2.5 * s
             second = float(scores[far].max()) if far.any() else -1.0
             result.peak_ratio = float(scores[k] / second) if second > 0 else float("inf")
-        if s == usable[-1] and len(taus) >= 5:
-            # sub-step peak: least-squares parabola over the peak's neighbourhood (the
-            # finest level's curve is flat at its top and noisy step to step)
-            near = (np.abs(taus - best) <= max(5 * s, 0.5 * (prev_step or s))) & (scores > -1.0)
-            if near.sum() >= 5:
-                c2, c1, _ = np.polyfit(taus[near] - best, scores[near], 2)
-                if c2 < 0:
-                    best += float(np.clip(-c1 / (2 * c2), -0.5 * (prev_step or s), 0.5 * (prev_step or s)))
         result.levels.append((s, best, float(scores[k])))
         result.score = float(scores[k])
         prev_step = s
+    # the peak of the correlation is broad (people take ~0.1-1 s to cross a cell) and its
+    # top is flat to within noise at 1 ms steps: its centre is best found by a
+    # least-squares parabola over the upper part of the peak, +-0.6 scan periods
+    if prev_step is not None and prev_step <= 0.01:
+        half = float(np.clip(0.6 * period, 0.03, 0.15))
+        tt = best + np.linspace(-half, half, 13)
+        ss = np.array([_score_interp(ref, oth, float(t), min_overlap_s) for t in tt])
+        ok = ss > -1.0
+        if ok.sum() >= 7:
+            c2, c1, _ = np.polyfit(tt[ok] - best, ss[ok], 2)
+            if c2 < 0 and abs(c1 / (2 * c2)) <= half:
+                best -= float(c1 / (2 * c2))
+                result.levels.append((0.0, best, float(ss[ok].max())))
     result.offset_s = best
     if result.score < 0.1:
         result.warnings.append(f"weak time correlation ({result.score:.2f}): too little shared movement?")
