@@ -218,7 +218,7 @@ def test_legs_alternate_and_the_standing_leg_stays(hall_run):
         swaps = int(np.sum(swing[1:] != swing[:-1]))
         assert path / 0.9 - 2 <= swaps <= path / 0.4 + 2
         gap = np.hypot(*(a[:, 1:] - b[:, 1:]).T)
-        assert gap.max() < 0.9 and gap.max() > 0.3
+        assert 0.3 < np.percentile(gap, 99) < 0.8 and gap.max() < 0.95  # wider only in sharp turns
 
 
 def test_truth_events_and_tracks(hall_run):
@@ -247,6 +247,8 @@ def test_truth_events_and_tracks(hall_run):
     walks = [r for r in res.truth_tracks if r.state == "walk" and math.hypot(r.vx, r.vy) > 0.5]
     err = [abs(math.remainder(r.heading - math.atan2(r.vy, r.vx), 2 * math.pi)) for r in walks]
     assert np.median(err) < 0.1
+    assert all(-math.pi <= r.heading <= math.pi for r in res.truth_tracks)
+    assert all(-math.pi <= e.angle <= math.pi for e in res.truth_events)
     # Truth rows carry the reference scans' stamps.
     ref_ms = {s.stamp_ns // 1_000_000 for s in res.scans["sick"]}
     assert {r.t_ms for r in res.truth_tracks} <= ref_ms

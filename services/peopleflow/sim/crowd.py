@@ -114,10 +114,12 @@ class Crowd:
         grow("stance", (), np.int64, 0)
         grow("step_dist", ())
         grow("step_len", (), fill=0.5)  # length of the current step, fixed at lift-off
+        grow("stance_reach", ())  # how far ahead of the body the standing foot landed
         grow("leg_r", ())
         grow("stopped", (), bool, False)
         grow("pending", ())
-        grow("fidget", (2, 2))  # standing: where each foot rests relative to its neutral place  # how long the other motion state has been holding (s)
+        grow("fidget", (2, 2))
+        grow("pass_side", (), fill=1.0)  # +1 / -1: which way round an obstacle in the way  # standing: where each foot rests relative to its neutral place  # how long the other motion state has been holding (s)
         self.cap = cap
 
     def _add(self, pos, heading, v_pref, leader_pid, slot, route, exit_portal) -> int:
@@ -145,10 +147,12 @@ class Crowd:
         self.stance[i] = 0
         self.step_dist[i] = 0.0
         self.step_len[i] = _step_length(v_pref)
+        self.stance_reach[i] = 0.15
         self.leg_r[i] = self.rng.uniform(0.06, 0.08)
         self.stopped[i] = False
         self.pending[i] = 0.0
         self.fidget[i] = 0.0
+        self.pass_side[i] = 1.0 if self.rng.random() < 0.5 else -1.0
         self.routes.append(list(route))
         self.exit_portal.append(exit_portal)
         self.goal[i] = route[0][:2] if route else pos
@@ -157,7 +161,7 @@ class Crowd:
     def _remove(self, keep: np.ndarray) -> None:
         idx = np.flatnonzero(keep)
         for name in ("pid", "pos", "vel", "heading", "v_pref", "goal", "dwell_until", "goal_since", "leader", "slot",
-                     "feet", "swing_from", "stance", "step_dist", "step_len", "leg_r", "stopped", "pending", "fidget"):
+                     "feet", "swing_from", "stance", "step_dist", "step_len", "stance_reach", "leg_r", "stopped", "pending", "fidget", "pass_side"):
             arr = getattr(self, name)
             arr[: len(idx)] = arr[idx]
         self.routes = [self.routes[i] for i in idx]
@@ -267,7 +271,8 @@ class Crowd:
         new_h = np.arctan2(vel[:, 1], vel[:, 0])
         # Smooth the heading a little so the gait does not wobble with small velocity noise.
         dh = np.remainder(new_h - self.heading[:n] + np.pi, 2 * np.pi) - np.pi
-        self.heading[:n] = np.where(moving, self.heading[:n] + dh * min(1.0, dt / 0.15), self.heading[:n])
+        h = self.heading[:n] + dh * min(1.0, dt / 0.15)
+        self.heading[:n] = np.where(moving, np.remainder(h + np.pi, 2 * np.pi) - np.pi, self.heading[:n])
         self._gait(dt, sp)
 
     def _leader_index(self) -> np.ndarray:
@@ -378,13 +383,22 @@ class Crowd:
             force += np.sum(mag[..., None] * nrm, axis=1)
             # Slide around an obstacle instead of stalling in front of it: push along the
             # obstacle's surface, towards the side the desired direction leans to.
+            # Only the nearest obstacle steers (several faces of one pillar would cancel out);
+            # head-on, each person has a side they prefer to pass on.
+            rows = np.arange(n)
+            k = np.argmin(dw, axis=1)
+            nk = nrm[rows, k]
             vd = v_des / np.maximum(np.hypot(v_des[:, 0], v_des[:, 1]), 1e-6)[:, None]
-            into = -np.sum(nrm * vd[:, None, :], axis=2)  # > 0: heading into the obstacle
-            tang = vd[:, None, :] + into[..., None] * nrm
-            tn = np.hypot(tang[..., 0], tang[..., 1])
-            perp = np.stack([-nrm[..., 1], nrm[..., 0]], axis=-1)
-            tang = np.where((tn < 1e-3)[..., None], perp, tang / np.maximum(tn, 1e-6)[..., None])
-            force += np.sum((mag * np.clip(into, 0.0, 1.0) * 1.5)[..., None] * tang, axis=1)
+            into = -np.sum(nk * vd, axis=1)  # > 0: heading into the obstacle
+            # ... and only when it stands in the way (not a door jamb beside the path).
+            ahead = pos + vd * np.minimum(dist, 2.0)[:, None]
+            into = np.where(crosses_segments(pos, ahead, self.obstacles[k], pairwise=True), into, 0.0)
+            perp = np.column_stack([-nk[:, 1], nk[:, 0]])
+            lean = np.sum(perp * vd, axis=1)
+            # The side sticks (a person does not dither in front of a pillar): set by the goal's
+            # side when that is clear, else kept (initially by the person's own preference).
+            self.pass_side[:n] = np.where(np.abs(lean) > 0.3, np.sign(lean), self.pass_side[:n])
+            force += (mag[rows, k] * np.clip(into, 0.0, 1.0) * 2.0 * self.pass_side[:n])[:, None] * perp
         force[dwelling] *= 0.2  # standing people barely yield
         acc = (v_des - vel) / _TAU + force
         vel = vel + acc * dt
@@ -462,11 +476,24 @@ class Crowd:
         if slow.any():
             # Standing people shift their weight now and then: a foot moves a few cm.
             target[slow] += self.fidget[:n][slow, swing[slow]]
-        phase = self.step_dist[:n] / step
+        # A step ends when the body has passed the standing foot by as much as that foot was
+        # ahead when it landed plus half the new step: the feet stay about a step apart even
+        # when the speed (and so the step length) changes.
+        travel = np.maximum(self.stance_reach[:n] + reach, 0.1)
+        phase = self.step_dist[:n] / np.where(slow, step, travel)
         s = _smoothstep(phase)[:, None]
         rows = np.arange(n)
         self.feet[rows, swing] = self.swing_from[:n] + s * (target - self.swing_from[:n])
-        landed = np.flatnonzero(phase >= 1.0)
+        # In sharp turns the body can leave the standing foot behind: then the swinging foot
+        # comes down where it is and the far one steps (nobody straddles more than ~0.9 m).
+        stance_pos = self.feet[rows, self.stance[:n]]
+        far = (np.hypot(*(stance_pos - self.pos[:n]).T) > 0.5) & (phase > 0.3) & (phase < 1.0)
+        done = phase >= 1.0
+        if far.any():
+            self.stance_reach[:n][far] = np.clip(
+                np.sum((self.feet[rows, swing] - self.pos[:n])[far] * np.column_stack([c, sn])[far], axis=1), 0.0, 0.4)
+            target[far] = self.feet[rows[far], swing[far]]
+        landed = np.flatnonzero(done | far)
         if len(landed):
             self.feet[landed, swing[landed]] = target[landed]
             old_stance = self.stance[landed]
@@ -474,6 +501,8 @@ class Crowd:
             self.swing_from[landed] = self.feet[landed, old_stance]
             self.step_dist[landed] = 0.0
             self.step_len[landed] = _step_length(sp[landed])
+            normal = np.flatnonzero(done[landed])
+            self.stance_reach[landed[normal]] = reach[landed[normal]]
 
     # ----------------------------------------------------------------- views
     def leg_circles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

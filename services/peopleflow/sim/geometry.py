@@ -144,17 +144,21 @@ def nearest_on_segments(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
     return a + u[..., None] * e
 
 
-def crosses_segments(p: np.ndarray, q: np.ndarray, segments: np.ndarray) -> np.ndarray:
-    """Whether each straight path p[i] -> q[i] crosses any of the segments (proper crossings;
-    touching an end point counts)."""
+def crosses_segments(p: np.ndarray, q: np.ndarray, segments: np.ndarray, pairwise: bool = False) -> np.ndarray:
+    """Whether each straight path p[i] -> q[i] crosses any of the segments (touching an end
+    point counts). `pairwise`: segments[i] is the only segment tested for path i."""
     p = np.asarray(p, dtype=np.float64).reshape(-1, 2)
     q = np.asarray(q, dtype=np.float64).reshape(-1, 2)
     s = np.asarray(segments, dtype=np.float64).reshape(-1, 4)
     if not len(s) or not len(p):
         return np.zeros(len(p), dtype=bool)
     d = (q - p)[:, None, :]
-    a = s[None, :, :2]
-    e = (s[:, 2:] - s[:, :2])[None, :, :]
+    if pairwise:
+        a = s[:, None, :2]
+        e = (s[:, 2:] - s[:, :2])[:, None, :]
+    else:
+        a = s[None, :, :2]
+        e = (s[:, 2:] - s[:, :2])[None, :, :]
     w = a - p[:, None, :]
     den = d[..., 0] * e[..., 1] - d[..., 1] * e[..., 0]
     ok = np.abs(den) > _EPS
