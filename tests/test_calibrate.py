@@ -106,6 +106,18 @@ def test_command_errors(tmp_path, capsys):
         read_calibration(broken)
 
 
+def test_nobody_walking_gives_the_pose_but_no_clock(tmp_path, capsys):
+    sc = _scenario("corridor", crowd=0.0, warmup_s=0.0)
+    site = write_simulation(simulate(sc, 20.0, seed=2), tmp_path / "site")
+    out = tmp_path / "cal.json"
+    assert cli.main(["calibrate", str(site), "--out", str(out)]) == 1
+    assert "no clock offset found for hokuyo" in capsys.readouterr().err
+    doc = json.loads(out.read_text())
+    h = doc["sensors"]["hokuyo"]
+    assert h["time_offset_found"] is False and h["time_offset_ms"] == 0.0
+    assert any("time offset NOT found" in w for w in h["warnings"])
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name,seed,overrides,pose,ts_form,duration", [
     ("hall", 1, {"crowd": 0.5}, None, "epoch", 90.0),

@@ -132,16 +132,19 @@ class SensorFit:
     time_peak_ratio: float = float("inf")
     warnings: list[str] = field(default_factory=list)
     iterations: int = 0
+    time_found: bool = True
 
     def to_json(self, reference: bool = False) -> dict[str, Any]:
         d: dict[str, Any] = {"x": round(self.x, 6), "y": round(self.y, 6), "yaw": round(self.yaw, 8),
                              "time_offset_ms": round(self.time_offset_ms, 3)}
         if not reference:
             d.update(icp_rmse_m=round(self.icp_rmse_m, 5), overlap=round(self.overlap, 4),
-                     icp_keep=round(self.keep, 3), time_score=round(self.time_score, 4),
+                     icp_keep=round(self.keep, 3), time_score=round(self.time_score, 4) if math.isfinite(self.time_score) else 0.0,
                      iterations=self.iterations)
             if math.isfinite(self.time_peak_ratio):
                 d["time_peak_ratio"] = round(self.time_peak_ratio, 3)
+            if not self.time_found:
+                d["time_offset_found"] = False
             if self.warnings:
                 d["warnings"] = list(self.warnings)
         return d
@@ -267,8 +270,16 @@ def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.Backg
     for it in range(1, params.iterations + 1):  # noqa: B007 (reported)
         fb = foreground_points(oth, m_oth, pose, params)
         window = None if offset_s is None else 1.0
-        tres = temporal.foreground_offset(fa, fb, cell=params.cell_m, center_s=offset_s,
-                                          max_offset_s=window if window is not None else params.max_offset_s)
+        try:
+            tres = temporal.foreground_offset(fa, fb, cell=params.cell_m, center_s=offset_s,
+                                              max_offset_s=window if window is not None else params.max_offset_s)
+        except ValueError as e:
+            if offset_s is not None:
+                break  # keep the estimate of the previous round
+            # the pose is still worth having; the clock is not known
+            warnings.append(f"time offset NOT found ({e}); written as 0")
+            fit = SensorFit(0.0, 0.0, 0.0, 0.0, rmse, overlap, keep, 0.0, float("nan"), warnings, it, time_found=False)
+            return pose, fit
         changed_t = offset_s is None or abs(tres.offset_s - offset_s) > 0.001
         offset_s = tres.offset_s
         if not use_fg:

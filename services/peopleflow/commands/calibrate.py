@@ -12,7 +12,8 @@ all at the origin) and after alignment, like the crossroads paper's Fig. 5.
 Site parameters: an optional [calibration] table (besides `file`) sets
 CalibrationParams fields, e.g. `motion = "moving"`, `max_offset_s = 120`, `iterations = 4`.
 Exit status 0; 2 for a bad site file, a missing log or a log without scans; 1 when the
-alignment itself fails.
+alignment itself fails or a clock offset could not be found (the file is still written,
+that sensor with time_offset_ms 0 and "time_offset_found": false).
 """
 
 from __future__ import annotations
@@ -182,4 +183,8 @@ def main(args: argparse.Namespace) -> int:
     print(f"wrote {out}")
     if args.plot:
         print(f"wrote {plot(result, recordings, args.plot)}")
+    lost = [sid for sid, f in result.sensors.items() if not f.time_found]
+    if lost:
+        print(f"peopleflow calibrate: no clock offset found for {', '.join(lost)} (see the warnings)", file=sys.stderr)
+        return 1
     return 0
