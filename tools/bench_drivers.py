@@ -4,7 +4,8 @@ Hokuyo UTM-30LX 40 Hz x 1081 beams (MD, 3-char). Target: under 5 % of one core e
 Each driver runs as its own process, exactly as `peopleflow service` runs it (bus session,
 status heartbeat, publishing every scan to a subscriber in this process), against a fake
 sensor process. The driver process measures its own CPU time (all threads, zenoh's
-included) with time.process_time() over a window after a warm-up.
+included) with time.process_time() over a window after a warm-up. `scans` counts the
+window; `rx_total` is what the subscriber here received over the whole run (warm-up too).
 
     .venv/bin/python tools/bench_drivers.py [--seconds 10] [--only sick-cola-b ...]
 """
@@ -135,7 +136,7 @@ def main() -> int:
     args = p.parse_args()
     if args.child:
         return child(args)
-    print(f"{'driver':<13}{'scans':>7}{'received':>9}{'rate_hz':>9}{'cpu_s':>8}{'wall_s':>8}{'cpu_%core':>11}"
+    print(f"{'driver':<13}{'scans':>7}{'rx_total':>9}{'rate_hz':>9}{'cpu_s':>8}{'wall_s':>8}{'cpu_%core':>11}"
           f"{'damaged':>9}{'jitter_ms':>11}  target < 5 %")
     worst = 0.0
     for name in args.only or CASES:
