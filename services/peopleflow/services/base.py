@@ -199,7 +199,10 @@ async def _serve(site: Site, name: str, main: ServiceMain, options: ServiceOptio
         rc = 1
         try:
             rc = int(await main(ctx) or 0)
-            ctx.set_state("done")
+            if rc == 0:
+                ctx.set_state("done")
+            else:
+                ctx.set_state("error", ctx.message or f"exit status {rc}")
         except asyncio.CancelledError:
             ctx.set_state("stopped")
             rc = 0
