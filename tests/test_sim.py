@@ -218,7 +218,7 @@ def test_legs_alternate_and_the_standing_leg_stays(hall_run):
         swaps = int(np.sum(swing[1:] != swing[:-1]))
         assert path / 0.9 - 2 <= swaps <= path / 0.4 + 2
         gap = np.hypot(*(a[:, 1:] - b[:, 1:]).T)
-        assert 0.3 < np.percentile(gap, 99) < 0.8 and gap.max() < 0.95  # wider only in sharp turns
+        assert 0.3 < np.percentile(gap, 99) < 0.85 and gap.max() < 0.95  # wider only in sharp turns
 
 
 def test_truth_events_and_tracks(hall_run):

@@ -119,7 +119,8 @@ class Crowd:
         grow("stopped", (), bool, False)
         grow("pending", ())
         grow("fidget", (2, 2))
-        grow("pass_side", (), fill=1.0)  # +1 / -1: which way round an obstacle in the way  # standing: where each foot rests relative to its neutral place  # how long the other motion state has been holding (s)
+        grow("pass_side", (), fill=1.0)
+        grow("slow_since", ())  # since when a walker has made no headway (s)  # +1 / -1: which way round an obstacle in the way  # standing: where each foot rests relative to its neutral place  # how long the other motion state has been holding (s)
         self.cap = cap
 
     def _add(self, pos, heading, v_pref, leader_pid, slot, route, exit_portal) -> int:
@@ -153,6 +154,7 @@ class Crowd:
         self.pending[i] = 0.0
         self.fidget[i] = 0.0
         self.pass_side[i] = 1.0 if self.rng.random() < 0.5 else -1.0
+        self.slow_since[i] = self.t
         self.routes.append(list(route))
         self.exit_portal.append(exit_portal)
         self.goal[i] = route[0][:2] if route else pos
@@ -161,7 +163,7 @@ class Crowd:
     def _remove(self, keep: np.ndarray) -> None:
         idx = np.flatnonzero(keep)
         for name in ("pid", "pos", "vel", "heading", "v_pref", "goal", "dwell_until", "goal_since", "leader", "slot",
-                     "feet", "swing_from", "stance", "step_dist", "step_len", "stance_reach", "leg_r", "stopped", "pending", "fidget", "pass_side"):
+                     "feet", "swing_from", "stance", "step_dist", "step_len", "stance_reach", "leg_r", "stopped", "pending", "fidget", "pass_side", "slow_since"):
             arr = getattr(self, name)
             arr[: len(idx)] = arr[idx]
         self.routes = [self.routes[i] for i in idx]
@@ -275,6 +277,49 @@ class Crowd:
         self.heading[:n] = np.where(moving, np.remainder(h + np.pi, 2 * np.pi) - np.pi, self.heading[:n])
         self._gait(dt, sp)
 
+    def _detour(self, pos: np.ndarray, goal: np.ndarray) -> tuple[float, float] | None:
+        """A free point ~1 m away, sideways or back from the goal direction, reachable in a
+        straight line and on the floor (when the world describes it)."""
+        d = goal - pos
+        base = math.atan2(d[1], d[0])
+        world = self.sc.world
+        for _ in range(8):
+            a = base + self.rng.choice([-1.0, 1.0]) * self.rng.uniform(math.pi / 3, math.pi)
+            q = pos + self.rng.uniform(0.8, 1.5) * np.array([math.cos(a), math.sin(a)])
+            if crosses_segments(pos[None, :], q[None, :], self.obstacles)[0]:
+                continue
+            if world.floor and not world.on_floor(q[0], q[1])[0]:
+                continue
+            near = nearest_on_segments(q[None, :], self.obstacles)[0]
+            if len(near) and np.min(np.hypot(*(q - near).T)) < 0.35:
+                continue
+            return (float(q[0]), float(q[1]))
+        return None
+
+    def _slot_free(self, lead_pos: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """A slot is free when the leader sees it (no wall between) and it is off the walls."""
+        ok = ~crosses_segments(lead_pos, target, self.sc.world.segments)
+        if len(self.obstacles):
+            near = nearest_on_segments(target, self.obstacles)
+            ok &= np.min(np.hypot(*(target[:, None, :] - near).transpose(2, 0, 1)), axis=1) >= 0.35
+        return ok
+
+    def _slot_targets(self, lead_pos: np.ndarray, lead_heading: np.ndarray, slot: np.ndarray) -> np.ndarray:
+        """Where each follower walks: beside the leader; the other side when that side is
+        against a wall; behind the leader when both are (a doorway, a corridor). Decided from
+        the leader's pose alone, so a follower does not dither between choices."""
+        lat = np.column_stack([-np.sin(lead_heading), np.cos(lead_heading)])
+        fwd = np.column_stack([np.cos(lead_heading), np.sin(lead_heading)])
+        target = lead_pos + lat * slot[:, None]
+        free = self._slot_free(lead_pos, target)
+        if not free.all():
+            other = lead_pos + lat * -slot[:, None]
+            use_other = ~free & self._slot_free(lead_pos, other)
+            target[use_other] = other[use_other]
+            behind = ~free & ~use_other
+            target[behind] = lead_pos[behind] - fwd[behind] * 0.6
+        return target
+
     def _leader_index(self) -> np.ndarray:
         """Row of each person's leader (-1: leads itself, or the leader has gone). Rows stay
         in ascending id order (appended in order, removal keeps order): a binary search."""
@@ -311,6 +356,19 @@ class Crowd:
         solo = lead_idx < 0
         to_goal = self.goal[:n] - pos
         dist = np.hypot(to_goal[:, 0], to_goal[:, 1])
+        # Deadlock breaker: someone who has made no headway for 4 s (jammed in a corner or a
+        # crowd) takes a detour via a nearby free point.
+        sp_now = np.hypot(vel[:, 0], vel[:, 1])
+        moving_on = dwelling | (sp_now > 0.25) | (dist < 1.0) | ~solo
+        self.slow_since[:n] = np.where(moving_on, t, self.slow_since[:n])
+        for i in np.flatnonzero(t - self.slow_since[:n] > 4.0):
+            self.slow_since[i] = t
+            detour = self._detour(pos[i], self.goal[i])
+            if detour is not None and self.routes[i]:
+                self.routes[i].insert(0, (*detour, 0.0))
+                self.goal[i] = detour
+                self.goal_since[i] = t
+                dist[i] = float(np.hypot(*(self.goal[i] - pos[i])))
         for i in np.flatnonzero(solo & ~dwelling):
             route = self.routes[i]
             if not route:
@@ -348,13 +406,7 @@ class Crowd:
         if len(fol):
             li = lead_idx[fol]
             lh = self.heading[:n][li]
-            lat = np.column_stack([-np.sin(lh), np.cos(lh)])
-            target = pos[li] + lat * self.slot[:n][fol, None]
-            # A slot behind a wall (the leader in a doorway): follow the leader instead.
-            blocked = crosses_segments(pos[fol], target, self.sc.world.segments)
-            if blocked.any():
-                back = np.column_stack([np.cos(lh), np.sin(lh)]) * 0.6
-                target[blocked] = pos[li[blocked]] - back[blocked]
+            target = self._slot_targets(pos[li], lh, self.slot[:n][fol])
             gain = 2.0
             v_des[fol] = vel[li] + gain * (target - pos[fol])
             sp = np.hypot(v_des[fol, 0], v_des[fol, 1])
@@ -367,7 +419,9 @@ class Crowd:
 
         force = np.zeros((n, 2))
         if n > 1:
-            diff = pos[:, None, :] - pos[None, :, :]
+            # A tiny per-person offset: two people on one spot still push apart.
+            jit = 1e-3 * np.column_stack([np.cos(pid * 2.39996), np.sin(pid * 2.39996)])
+            diff = (pos + jit)[:, None, :] - (pos + jit)[None, :, :]
             d = np.hypot(diff[..., 0], diff[..., 1])
             np.fill_diagonal(d, np.inf)
             same_group = (np.where(solo, pid, leader)[:, None] == np.where(solo, pid, leader)[None, :])
