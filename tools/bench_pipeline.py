@@ -1,0 +1,137 @@
+#!/usr/bin/env python3
+"""The whole pipeline: speed of `peopleflow run --fast` against real time, peak memory of
+the process tree, and live latency from a scan's arrival to its tracks message.
+
+    .venv/bin/python tools/bench_pipeline.py [--minutes 30] [--latency-seconds 60]
+
+1. Simulates the hall (two sensors) for --minutes, calibrates it, and runs the whole
+   graph with --fast: prints wall time, the factor over real time and peak RSS.
+2. Runs the graph on a shorter simulation at recorded speed (as a live site would
+   deliver scans) and, on the bus, times each reference scan's arrival against the
+   arrival of the tracks message of its frame: prints p50 / p99 / max latency.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench_replay import tree_rss_kb
+from peopleflow import messages
+from peopleflow.bus import Bus, free_loopback_endpoint
+from peopleflow.config import load_site
+from peopleflow.sim import presets
+from peopleflow.sim.writer import write_scenario
+
+
+def simulate(folder: Path, seconds: float, seed: int) -> Path:
+    t = time.time()
+    site = write_scenario(presets.get("hall"), seconds, folder, seed=seed)
+    print(f"simulated {seconds / 60:g} min of the hall in {time.time() - t:.0f} s")
+    t = time.time()
+    subprocess.run([sys.executable, "-m", "peopleflow.cli", "calibrate", str(site), "--out",
+                    str(folder / "calibration.json")], check=True, capture_output=True)
+    print(f"calibrated in {time.time() - t:.0f} s")
+    return site
+
+
+def fast_run(site: Path, out: Path, seconds: float) -> None:
+    env = dict(os.environ, PEOPLEFLOW_BUS=free_loopback_endpoint())
+    argv = [sys.executable, "-m", "peopleflow.cli", "run", str(site), "--out", str(out), "--fast"]
+    t = time.time()
+    proc = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    peak, per_process = 0, {}
+    stop = threading.Event()
+
+    def sample() -> None:
+        nonlocal peak
+        while not stop.is_set():
+            peak = max(peak, tree_rss_kb(proc.pid, per_process))
+            time.sleep(0.5)
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    _, err = proc.communicate()
+    wall = time.time() - t
+    stop.set()
+    th.join()
+    if proc.returncode != 0:
+        print(err[-4000:], file=sys.stderr)
+        raise SystemExit(f"run --fast failed with status {proc.returncode}")
+    print(f"run --fast: {seconds / 60:g} min of two-sensor data in {wall:.1f} s = {seconds / wall:.0f}x real time "
+          f"(start-up and drain included); peak RSS of the process tree {peak / 1024:.0f} MiB")
+    print("peak RSS per process: " + ", ".join(f"{k} {v / 1024:.0f} MiB" for k, v in sorted(per_process.items())))
+
+
+async def measure_latency(site_path: Path, out: Path, endpoint: str) -> list[float]:
+    site = load_site(site_path)
+    ref = site.reference.id
+    arrivals: dict[int, int] = {}
+    latencies: list[float] = []
+    env = dict(os.environ, PEOPLEFLOW_BUS=endpoint)
+    os.environ["PEOPLEFLOW_BUS"] = endpoint
+    proc = subprocess.Popen([sys.executable, "-m", "peopleflow.cli", "run", str(site_path), "--out", str(out)],
+                            env=env, stdin=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        await asyncio.sleep(1.0)
+        async with Bus(site, "bench-latency") as bus:
+            scans = bus.subscribe(bus.keys.scan(ref))
+            tracks = bus.subscribe(bus.keys.tracks)
+
+            async def read_scans() -> None:
+                async for _key, payload in scans:
+                    arrivals[messages.decode(payload, check=False)["seq"]] = time.perf_counter_ns()
+
+            async def read_tracks() -> None:
+                async for _key, payload in tracks:
+                    now = time.perf_counter_ns()
+                    seq = messages.decode(payload, check=False).get("scan_seqs", {}).get(ref)
+                    if seq in arrivals:
+                        latencies.append((now - arrivals.pop(seq)) / 1e6)
+
+            readers = [asyncio.ensure_future(read_scans()), asyncio.ensure_future(read_tracks())]
+            while proc.poll() is None:
+                await asyncio.sleep(0.2)
+            for r in readers:
+                r.cancel()
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait()
+    return latencies
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--minutes", type=float, default=30.0, help="simulated minutes for the --fast run (default 30)")
+    ap.add_argument("--latency-seconds", type=float, default=60.0, help="simulated seconds for the live latency run")
+    ap.add_argument("--seed", type=int, default=5)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        if args.minutes > 0:
+            site = simulate(folder / "fast", args.minutes * 60, args.seed)
+            fast_run(site, folder / "fast-out", args.minutes * 60)
+        if args.latency_seconds > 0:
+            site = simulate(folder / "live", args.latency_seconds, args.seed)
+            lat = asyncio.run(measure_latency(site, folder / "live-out", free_loopback_endpoint()))
+            if not lat:
+                print("latency: no frames measured")
+                return 1
+            a = np.array(lat)
+            print(f"live latency, reference scan arrival -> its tracks message, {a.size} frames: "
+                  f"p50 {np.percentile(a, 50):.1f} ms, p99 {np.percentile(a, 99):.1f} ms, max {a.max():.1f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
