@@ -63,6 +63,18 @@ def test_hall_in_memory():
     assert doc["sensors"]["hokuyo"]["icp_rmse_m"] < 0.02
 
 
+@pytest.mark.slow
+def test_spatial_temporal_iteration_with_foreground_correspondences():
+    sc = _scenario("hall", time_offsets={"hokuyo": 3141.0})
+    res = simulate(sc, 60.0, seed=8)
+    recs = [SensorRecording.from_scans(s.id, res.scans[s.id]) for s in res.sensors]
+    out = calibrate(recs, CalibrationParams(use_foreground="always", seed=8))
+    assert out.sensors["hokuyo"].iterations >= 2  # pose and offset were iterated
+    truth = {"reference": "sick", "sensors": {s.id: {"x": s.x, "y": s.y, "yaw": s.yaw,
+                                                     "time_offset_ms": s.time_offset_ms} for s in res.sensors}}
+    _check(out.to_json(), truth, "hall seed 8 foreground in ICP")
+
+
 def test_command_on_a_written_site_iso_stamps(tmp_path, capsys):
     sc = _scenario("corridor", time_offsets={"hokuyo": -7321.0})
     site = write_simulation(simulate(sc, 60.0, seed=1), tmp_path / "site", ts_form="iso")

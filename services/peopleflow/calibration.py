@@ -10,10 +10,13 @@ Fixed sensors (the crossroads case):
 3. temporal: both sensors' foreground (what is nearer than the background, i.e.
    people) put into the reference frame with that pose, then the clock offset by
    correlation, coarse to fine (`algorithms.temporal.foreground_offset`);
-4. iterate: when the backgrounds overlap little, or the pose is ambiguous, the
-   time-aligned foreground (the same people seen by both at the same instant) adds
-   correspondences to ICP, which changes the pose, which changes the foreground's place
-   and so the offset: repeat until pose and offset settle.
+4. when several poses fit the walls about as well (long halls, corridors, symmetric
+   rooms), the people decide: the pose under which both sensors' foreground correlates
+   best in space and time wins;
+5. iterate: when the backgrounds overlap little, the time-aligned foreground (the same
+   people seen by both at the same instant) adds correspondences to ICP, which changes
+   the pose, which changes the foreground's place and so the offset: repeat until pose
+   and offset settle.
 
 Sensors moving together on a platform (no stationary background: e.g. three lasers on a
 robot): the clock offset comes from the platform's yaw rate, which every rigidly
@@ -104,7 +107,7 @@ class CalibrationParams:
     iterations: int = 4
     seed: int = 0
     tune: bool = True  # differential evolution of ICP's kept share
-    use_foreground: str = "auto"  # "auto" | "always" | "never": foreground pairs in ICP
+    use_foreground: str = "auto"  # "auto" (when backgrounds overlap < 15 %) | "always" | "never"
     # moving platforms
     pairs: int = 40  # simultaneous scan pairs used for the pose
     max_pair_dt_s: float = 0.02
@@ -233,8 +236,10 @@ def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.Backg
     warnings = list(res.warnings)
     pose = res.pose
     fa = foreground_points(ref, m_ref, (0.0, 0.0, 0.0), params)
-    use_fg = params.use_foreground == "always" or (
-        params.use_foreground == "auto" and (res.overlap < 0.3 or any(w.startswith("ambiguous") for w in warnings)))
+    # time-aligned foreground in ICP: the two sensors see opposite sides of each leg, which
+    # biases the pose by a few millimetres to centimetres, so only when the backgrounds
+    # alone cannot do (they hardly overlap)
+    use_fg = params.use_foreground == "always" or (params.use_foreground == "auto" and res.overlap < 0.15)
     rivals = [a[0] for a in res.alternatives if a[1] > 0.05][:10]
     if rivals and rel_guess is None:
         # several poses fit the walls about as well (long halls, corridors, symmetric
@@ -262,7 +267,6 @@ def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.Backg
             warnings = [w for w in warnings if not w.startswith("ambiguous")] + [
                 w for w in res.warnings if w not in warnings]
             warnings.append("pose chosen among similar fits by the people's movement")
-            use_fg = params.use_foreground != "never"
     offset_s: float | None = None
     tres = None
     rmse, keep, overlap = res.rmse, res.keep, res.overlap

@@ -13,7 +13,7 @@ reference set's frame. `align(ref, mov)` needs no initial guess:
    local line normals), rejecting the worst `1 - keep` share of correspondences.
 3. The kept share is tuned for the best candidate by differential evolution (the
    crossroads paper's genetic search) on the trimmed-ICP objective
-   psi(keep) = rmse(keep) / keep ** 2 (Chetverikov's TrICP), then ICP is run with it.
+   psi(keep) = mse(keep) / keep ** 3 (Chetverikov's TrICP), then ICP is run with it.
 
 The fit is reported with RMSE, the overlap share and warnings when another distinct
 pose fits about as well (symmetric rooms) or the overlap is small.
@@ -159,6 +159,8 @@ def trimmed_icp(
     max_iter: int = 60,
     max_dist: float = 1.5,
     tol: float = 1e-6,
+    mov_normals: tuple[np.ndarray, np.ndarray] | None = None,
+    max_normal_deg: float = 25.0,
 ) -> IcpRun:
     """Trimmed point-to-line ICP of `mov` onto `ref` starting at `init`.
 
@@ -166,6 +168,9 @@ def trimmed_icp(
     the `keep` share with the smallest distances is used, the rest rejected. The error of
     a correspondence is the distance to the reference point's local line (where the line
     is well defined; the plain distance on corners), solved linearised for the increment.
+    With `mov_normals` (normals, quality of the moving points, see line_normals) a pair
+    of wall points whose walls differ in direction by more than max_normal_deg is no
+    correspondence at all: with little overlap, such pairs would otherwise drag the pose.
     """
     mov = np.asarray(mov, dtype=np.float64)
     pose = (float(init[0]), float(init[1]), wrap(float(init[2])))
@@ -173,10 +178,27 @@ def trimmed_icp(
     rmse = float("inf")
     it = 0
     kept = 0
+    cos_max = math.cos(math.radians(max_normal_deg))
+
+    def compatible(idx_: np.ndarray, ok_: np.ndarray, yaw: float) -> np.ndarray:
+        if mov_normals is None:
+            return ok_
+        nm, qm = mov_normals
+        j = np.nonzero(ok_)[0]
+        c, s_ = math.cos(yaw), math.sin(yaw)
+        rx = c * nm[j, 0] - s_ * nm[j, 1]
+        ry = s_ * nm[j, 0] + c * nm[j, 1]
+        k = idx_[j]
+        dot = np.abs(rx * ref.normals[k, 0] + ry * ref.normals[k, 1])
+        bad = (qm[j] > 0.6) & (ref.quality[k] > 0.6) & (dot < cos_max)
+        out = ok_.copy()
+        out[j[bad]] = False
+        return out
+
     for it in range(1, max_iter + 1):  # noqa: B007 (the count is reported)
         q = transform(mov, pose)
         d, idx = ref.tree.query(q, distance_upper_bound=max_dist)
-        ok = np.isfinite(d)
+        ok = compatible(idx, np.isfinite(d), pose[2])
         if ok.sum() < 3:
             break
         cand = np.nonzero(ok)[0]
@@ -221,7 +243,7 @@ def trimmed_icp(
     # final residual at the final pose
     q = transform(mov, pose)
     d, idx = ref.tree.query(q, distance_upper_bound=max_dist)
-    ok = np.nonzero(np.isfinite(d))[0]
+    ok = np.nonzero(compatible(idx, np.isfinite(d), pose[2]))[0]
     if len(ok) >= 3:
         if len(ok) > n_keep:
             ok = ok[np.argpartition(d[ok], n_keep - 1)[:n_keep]]
@@ -243,24 +265,33 @@ def overlap_fraction(ref: Reference, mov: np.ndarray, pose: Pose, inlier_m: floa
 
 
 def tune_keep(
-    ref: Reference, mov: np.ndarray, init: Pose, *, bounds: tuple[float, float] = (0.2, 1.0),
+    ref: Reference, mov: np.ndarray, init: Pose, *, bounds: tuple[float, float] = (0.05, 1.0),
     lam: float = 2.0, seed: int = 0, maxiter: int = 12, popsize: int = 8,
+    mov_normals: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[float, IcpRun]:
-    """Kept share of correspondences chosen by differential evolution on psi = rmse / keep**lam."""
+    """Kept share of correspondences chosen by differential evolution on
+    psi = trimmed MSE / keep ** (1 + lam) (TrICP)."""
     cache: dict[int, IcpRun] = {}
 
     def run(keep: float) -> IcpRun:
         key = int(round(keep * 200))  # 0.5 % steps: ICP is deterministic, reuse runs
         if key not in cache:
-            cache[key] = trimmed_icp(ref, mov, init, key / 200.0)
+            cache[key] = trimmed_icp(ref, mov, init, key / 200.0, mov_normals=mov_normals)
         return cache[key]
 
     def psi(v: np.ndarray) -> float:
+        # Chetverikov's TrICP objective: trimmed MSE / keep ** (1 + lambda); the floor
+        # (1 mm^2) keeps noise-free synthetic data from rewarding ever smaller trims
+        # the share actually kept: max_dist and the normal check may leave fewer than asked
         r = run(float(v[0]))
-        return (r.rmse + 1e-4) / (float(v[0]) ** lam)
+        f = max(min(float(v[0]), r.kept / max(len(mov), 1)), 1e-3)
+        return (r.rmse ** 2 + 1e-6) / (f ** (1.0 + lam))
 
-    res = differential_evolution(psi, [bounds], seed=seed, maxiter=maxiter, popsize=popsize,
-                                 tol=1e-3, polish=False, init="sobol")
+    # an even first population over the whole range: psi has a cliff where the trim starts
+    # to take in non-overlapping points, and a random start can miss the narrow side of it
+    pop = np.linspace(bounds[0], bounds[1], max(5, popsize * 2)).reshape(-1, 1)
+    res = differential_evolution(psi, [bounds], seed=seed, maxiter=maxiter, tol=1e-3, polish=False,
+                                 init=pop)
     keep = int(round(float(res.x[0]) * 200)) / 200.0
     return keep, run(keep)
 
@@ -415,10 +446,11 @@ class AlignResult:
     alternatives: list[tuple[Pose, float]] = field(default_factory=list)  # (pose, score) of others
 
 
-def refine(ref: Reference, mov: np.ndarray, start: Pose, keep: float = 0.3, cell: float = 0.2) -> IcpRun:
+def refine(ref: Reference, mov: np.ndarray, start: Pose, keep: float = 0.15, cell: float = 0.2,
+           mov_normals: tuple[np.ndarray, np.ndarray] | None = None) -> IcpRun:
     """Pull a coarse pose in: a strong trim first (partial overlap), then tighter gates."""
-    r = trimmed_icp(ref, mov, start, keep=keep, max_dist=max(5 * cell, 1.0))
-    r = trimmed_icp(ref, mov, r.pose, keep=keep, max_dist=0.3)
+    r = trimmed_icp(ref, mov, start, keep=keep, max_dist=max(5 * cell, 1.0), mov_normals=mov_normals)
+    r = trimmed_icp(ref, mov, r.pose, keep=keep, max_dist=0.3, mov_normals=mov_normals)
     return r
 
 
@@ -431,7 +463,7 @@ def align(
     mov_view: View | None = None,
     seed: int = 0,
     tune: bool = True,
-    keep: float = 0.3,
+    keep: float = 0.15,
     inlier_m: float = 0.10,
     min_overlap: float = 0.15,
     ambiguity_ratio: float = 0.9,
@@ -467,10 +499,11 @@ def align(
                     starts.append(c)
     else:
         starts = global_candidates(ref.points, mov, cell=cell, yaw_step_deg=yaw_step_deg, top_k=top_k)
-    mov_normals, _ = line_normals(mov)
+    mov_normals, mov_quality = line_normals(mov)
+    mn = (mov_normals, mov_quality)
     refined: list[tuple[IcpRun, float, float, float]] = []
     for cnd in starts:
-        r = refine(ref, mov, cnd.pose, keep=keep, cell=cell)
+        r = refine(ref, mov, cnd.pose, keep=keep, cell=cell, mov_normals=mn)
         refined.append((r, *pose_score(ref, mov, r.pose, ref_view, mov_view, inlier_m, mov_normals)))
     # best: the pose most of the moving set agrees with and nothing contradicts; a pose
     # that puts surfaces where the other sensor looks through is out whenever a
@@ -501,8 +534,8 @@ def align(
                 f"(score {alt_sc:.2f} vs {best_score:.2f}); symmetric scene? give an initial pose")
     k = keep
     if tune:
-        k, best = tune_keep(ref, mov, best.pose, seed=seed)
-        best = trimmed_icp(ref, mov, best.pose, keep=k, max_dist=0.3)
+        k, best = tune_keep(ref, mov, best.pose, seed=seed, mov_normals=mn)
+        best = trimmed_icp(ref, mov, best.pose, keep=k, max_dist=0.3, mov_normals=mn)
     _, ov, conflict = pose_score(ref, mov, best.pose, ref_view, mov_view, inlier_m, mov_normals)
     if ov < min_overlap:
         warnings.append(f"small overlap: only {ov:.0%} of the points match the reference")
