@@ -120,7 +120,8 @@ class Crowd:
         grow("pending", ())
         grow("fidget", (2, 2))
         grow("pass_side", (), fill=1.0)
-        grow("slow_since", ())  # since when a walker has made no headway (s)  # +1 / -1: which way round an obstacle in the way  # standing: where each foot rests relative to its neutral place  # how long the other motion state has been holding (s)
+        grow("slow_since", ())  # since when a walker has made no headway (s)
+        grow("best_dist", (), fill=math.inf)  # closest to the current goal since then (m)  # +1 / -1: which way round an obstacle in the way  # standing: where each foot rests relative to its neutral place  # how long the other motion state has been holding (s)
         self.cap = cap
 
     def _add(self, pos, heading, v_pref, leader_pid, slot, route, exit_portal) -> int:
@@ -155,6 +156,7 @@ class Crowd:
         self.fidget[i] = 0.0
         self.pass_side[i] = 1.0 if self.rng.random() < 0.5 else -1.0
         self.slow_since[i] = self.t
+        self.best_dist[i] = math.inf
         self.routes.append(list(route))
         self.exit_portal.append(exit_portal)
         self.goal[i] = route[0][:2] if route else pos
@@ -163,7 +165,7 @@ class Crowd:
     def _remove(self, keep: np.ndarray) -> None:
         idx = np.flatnonzero(keep)
         for name in ("pid", "pos", "vel", "heading", "v_pref", "goal", "dwell_until", "goal_since", "leader", "slot",
-                     "feet", "swing_from", "stance", "step_dist", "step_len", "stance_reach", "leg_r", "stopped", "pending", "fidget", "pass_side", "slow_since"):
+                     "feet", "swing_from", "stance", "step_dist", "step_len", "stance_reach", "leg_r", "stopped", "pending", "fidget", "pass_side", "slow_since", "best_dist"):
             arr = getattr(self, name)
             arr[: len(idx)] = arr[idx]
         self.routes = [self.routes[i] for i in idx]
@@ -351,6 +353,7 @@ class Crowd:
                 self.routes[i] = [(*p.spawn, 0.0)]
             self.goal[i] = self.routes[i][0][:2]
             self.goal_since[i] = t
+            self.best_dist[i] = math.inf
         leader = self.leader[:n]
         lead_idx = self._leader_index()
         solo = lead_idx < 0
@@ -358,16 +361,21 @@ class Crowd:
         dist = np.hypot(to_goal[:, 0], to_goal[:, 1])
         # Deadlock breaker: someone who has made no headway for 4 s (jammed in a corner or a
         # crowd) takes a detour via a nearby free point.
-        sp_now = np.hypot(vel[:, 0], vel[:, 1])
-        moving_on = dwelling | (sp_now > 0.25) | (dist < 1.0) | ~solo
+        # Headway = getting 0.3 m closer to the current goal.
+        better = dist < self.best_dist[:n] - 0.3
+        self.best_dist[:n] = np.where(better, dist, self.best_dist[:n])
+        moving_on = dwelling | better | (dist < 1.0) | ~solo
         self.slow_since[:n] = np.where(moving_on, t, self.slow_since[:n])
         for i in np.flatnonzero(t - self.slow_since[:n] > 4.0):
             self.slow_since[i] = t
+            self.best_dist[i] = np.inf
+            self.pass_side[i] = -self.pass_side[i]  # the other way round, too
             detour = self._detour(pos[i], self.goal[i])
             if detour is not None and self.routes[i]:
                 self.routes[i].insert(0, (*detour, 0.0))
                 self.goal[i] = detour
                 self.goal_since[i] = t
+                self.best_dist[i] = math.inf
                 dist[i] = float(np.hypot(*(self.goal[i] - pos[i])))
         for i in np.flatnonzero(solo & ~dwelling):
             route = self.routes[i]
@@ -393,6 +401,7 @@ class Crowd:
                 else:
                     self.goal[i] = route[0][:2]
                     self.goal_since[i] = t
+                    self.best_dist[i] = math.inf
         to_goal = self.goal[:n] - pos
         dist = np.maximum(np.hypot(to_goal[:, 0], to_goal[:, 1]), 1e-6)
         # Slow down towards a stop point or the exit, walk at the preferred speed otherwise.
