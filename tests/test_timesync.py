@@ -75,6 +75,37 @@ async def test_publishes_the_calibration_file_every_second(tmp_path, bus_env):
         assert m["sensors"]["hokuyo"] == cal["sensors"]["hokuyo"]
 
 
+async def test_saved_background_models_are_published(tmp_path, bus_env):
+    import numpy as np
+
+    from peopleflow.algorithms.background import BackgroundModel
+    from peopleflow.io.calibration_file import background_dir, save_background
+
+    cal = {"reference": "sick", "sensors": {"sick": {"x": 0.0, "y": 0.0, "yaw": 0.0, "time_offset_ms": 0.0}}}
+    site = _site(tmp_path, cal)
+    model = BackgroundModel(np.linspace(1, 5, 1081).astype(np.float32), np.full(1081, 0.02, np.float32),
+                            np.full(1081, 7, np.int32), -2.356, 0.00436)
+    save_background(background_dir(site.calibration_file), "sick", model, {"sensor": "sick"})
+    async with Bus(site, "probe", listen=True) as probe:
+        sub = probe.subscribe(probe.keys.background("sick"))
+        async with Bus(site, "timesync") as bus:
+            ctx = ServiceContext(site, "timesync", bus, ServiceOptions())
+            task = asyncio.ensure_future(timesync.main(ctx))
+            got = []
+            try:
+                async with asyncio.timeout(20):
+                    async for _, m in sub.messages():
+                        got.append(m)
+                        break
+            finally:
+                ctx.stopping.set()
+                await asyncio.wait_for(task, 5.0)
+    msg = got[0]
+    assert msg["kind"] == "background" and msg["sensor"] == "sick"
+    np.testing.assert_array_equal(messages.f32_array(msg["mean"]), model.mean)
+    np.testing.assert_array_equal(messages.i32_array(msg["count"]), model.count)
+
+
 async def test_without_a_calibration_file_the_site_poses_are_published(tmp_path, bus_env):
     site = _site(tmp_path, None)
     got = await _collect(site, 1)

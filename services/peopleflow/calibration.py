@@ -467,7 +467,7 @@ def _multi_trimmed(pairs: list[_Pair], init: Pose, keep: float, max_iter: int = 
 
 def multi_icp(pairs: list[_Pair], init: Pose, params: CalibrationParams) -> tuple[Pose, float, float]:
     """The pose over many pairs, the kept share tuned by differential evolution (on a subset
-    of the pairs, for time) on psi = rmse / keep**2."""
+    of the pairs, for time) on psi = trimmed MSE / keep**3."""
     from scipy.optimize import differential_evolution
 
     sub = pairs[:: max(1, len(pairs) // 10)]
@@ -477,7 +477,7 @@ def multi_icp(pairs: list[_Pair], init: Pose, params: CalibrationParams) -> tupl
         key = int(round(float(v[0]) * 50))
         if key not in cache:
             cache[key] = _multi_trimmed(sub, init, key / 50.0, max_iter=20)
-        return (cache[key].rmse + 1e-4) / (key / 50.0) ** 2
+        return (cache[key].rmse ** 2 + 1e-6) / (key / 50.0) ** 3  # TrICP: trimmed MSE / keep^3
 
     if params.tune:
         res = differential_evolution(psi, [(0.3, 1.0)], seed=params.seed, maxiter=6, popsize=5, tol=1e-3,

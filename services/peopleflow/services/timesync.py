@@ -4,7 +4,9 @@ At start it loads the site's calibration file (`[calibration] file`, written by
 `peopleflow calibrate`); without one, the site file's poses with zero offsets. Right after
 announcing itself, and then every `[timesync] period_s` (1 s), it publishes a
 `calibration` message on pf/<site>/calibration:
-`sensors = {id: {x, y, yaw, time_offset_ms, drift_ppm?, icp_rmse_m?}}`.
+`sensors = {id: {x, y, yaw, time_offset_ms, drift_ppm?, icp_rmse_m?}}`. The background
+models saved beside the calibration file are published too (`background` messages on
+pf/<site>/sensor/<id>/background), at start and every `background_every_s` (10 s).
 
 Live refinement (clock drift during long captures; `[timesync] refine`, default on when a
 sensor is live, off for replays of recorded logs that calibrate already aligned): the
@@ -45,6 +47,7 @@ class TimesyncParams:
     gain: float = 0.5
     learn_scans: int = 500
     fg_push_m: float = 0.045
+    background_every_s: float = 10.0
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TimesyncParams:
@@ -175,19 +178,20 @@ async def main(ctx: ServiceContext) -> int:
     refine = params.refine if params.refine is not None else any(s.live for s in site.sensors)
     trackers: dict[str, OffsetTracker] = {}
     subs = []
-    if refine and reference in sensors:
-        models: dict[str, bg.BackgroundModel | None] = {}
-        if site.calibration_file is not None:
-            from ..io.calibration_file import CalibrationFileError, background_dir, load_background
+    # the background models `peopleflow calibrate` saved: published for the other services
+    models: dict[str, bg.BackgroundModel | None] = {}
+    if site.calibration_file is not None and site.calibration_file.exists():
+        from ..io.calibration_file import CalibrationFileError, background_dir, load_background
 
-            folder = background_dir(site.calibration_file)
-            for s in site.sensors:
-                f = folder / f"{s.id}.npz"
-                if f.exists():
-                    try:
-                        models[s.id], _ = load_background(f)
-                    except CalibrationFileError as e:
-                        ctx.report(f"timesync: {e}")
+        folder = background_dir(site.calibration_file)
+        for s in site.sensors:
+            f = folder / f"{s.id}.npz"
+            if f.exists():
+                try:
+                    models[s.id], _ = load_background(f)
+                except CalibrationFileError as e:
+                    ctx.report(f"timesync: {e}")
+    if refine and reference in sensors:
         for s in site.sensors[1:]:
             if s.id in sensors and not s.mobile:
                 trackers[s.id] = OffsetTracker(s.id, reference, sensors, models, params)
@@ -196,7 +200,20 @@ async def main(ctx: ServiceContext) -> int:
                 if s.id == reference or s.id in trackers:
                     subs.append((s.id, ctx.bus.subscribe(ctx.keys.scan(s.id), max_pending=10_000)))
     pub = ctx.bus.publisher(ctx.keys.calibration)
+    bg_pubs = {sid: ctx.bus.publisher(ctx.keys.background(sid)) for sid, m in models.items() if m is not None}
     seq = 0
+    bg_seq = 0
+
+    def publish_backgrounds() -> None:
+        nonlocal bg_seq
+        for sid, p in bg_pubs.items():
+            m = models[sid]
+            assert m is not None
+            p.put(messages.make("background", "timesync", bg_seq, time.time_ns(), sensor=sid,
+                                angle_min=m.angle_min, angle_increment=m.angle_increment,
+                                mean=messages.f32_bytes(m.mean), std=messages.f32_bytes(m.std),
+                                count=messages.i32_bytes(m.count)))
+        bg_seq += 1
 
     def publish() -> None:
         nonlocal seq
@@ -209,13 +226,18 @@ async def main(ctx: ServiceContext) -> int:
     ctx.announce()
     ctx.counters["from"] = where
     publish()
+    publish_backgrounds()
 
     async def ticker() -> None:
+        ticks = 0
         while not ctx.stopping.is_set():
             try:
                 await asyncio.wait_for(ctx.stopping.wait(), timeout=params.period_s)
             except TimeoutError:
                 publish()
+                ticks += 1
+                if ticks % max(1, round(params.background_every_s / params.period_s)) == 0:
+                    publish_backgrounds()  # for services that join late
 
     async def listen(sid: str, sub) -> None:
         async for batch in sub.batches():
