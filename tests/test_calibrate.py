@@ -75,6 +75,21 @@ def test_spatial_temporal_iteration_with_foreground_correspondences():
     _check(out.to_json(), truth, "hall seed 8 foreground in ICP")
 
 
+@pytest.mark.slow
+def test_clock_drift_is_reported_for_a_long_recording():
+    drift = 300.0  # ppm: the hokuyo's clock gains 18 ms a minute
+    sc = _scenario("corridor", drift_ppm={"hokuyo": drift}, crowd=2.0)
+    res = simulate(sc, 300.0, seed=9)
+    recs = [SensorRecording.from_scans(s.id, res.scans[s.id]) for s in res.sensors]
+    f = calibrate(recs, CalibrationParams(seed=9)).sensors["hokuyo"]
+    truth0 = sc.sensor("hokuyo").time_offset_ms
+    print(f"drift {f.drift_ppm} ppm (truth {drift}), offset at start {f.time_offset_start_ms} (truth {truth0})")
+    assert f.drift_ppm is not None and abs(f.drift_ppm - drift) < 30.0
+    assert abs(f.time_offset_start_ms - truth0) < TIME_MS
+    # the constant offset is the best one over the recording: the truth at its middle
+    assert abs(f.time_offset_ms - (truth0 - drift * 1e-6 * 150.0 * 1e3)) < TIME_MS
+
+
 def test_command_on_a_written_site_iso_stamps(tmp_path, capsys):
     sc = _scenario("corridor", time_offsets={"hokuyo": -7321.0})
     site = write_simulation(simulate(sc, 60.0, seed=1), tmp_path / "site", ts_form="iso")

@@ -111,6 +111,10 @@ class CalibrationParams:
     # moving platforms
     pairs: int = 40  # simultaneous scan pairs used for the pose
     max_pair_dt_s: float = 0.02
+    # clock drift: the offset is also estimated in this many consecutive windows (0: off);
+    # time_offset_ms stays the best constant over the whole recording
+    drift_windows: int = 4
+    drift_max_stderr_ppm: float = 20.0
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> CalibrationParams:
@@ -136,6 +140,9 @@ class SensorFit:
     warnings: list[str] = field(default_factory=list)
     iterations: int = 0
     time_found: bool = True
+    drift_ppm: float | None = None  # the other clock gains this much (offset shrinks by it)
+    offset_spread_ms: float | None = None
+    time_offset_start_ms: float | None = None  # with a drift: the offset at the first scan
 
     def to_json(self, reference: bool = False) -> dict[str, Any]:
         d: dict[str, Any] = {"x": round(self.x, 6), "y": round(self.y, 6), "yaw": round(self.yaw, 8),
@@ -148,6 +155,11 @@ class SensorFit:
                 d["time_peak_ratio"] = round(self.time_peak_ratio, 3)
             if not self.time_found:
                 d["time_offset_found"] = False
+            if self.drift_ppm is not None:
+                d["drift_ppm"] = round(self.drift_ppm, 2)
+                d["drift_spread_ms"] = round(self.offset_spread_ms or 0.0, 2)
+                if self.time_offset_start_ms is not None:
+                    d["time_offset_start_ms"] = round(self.time_offset_start_ms, 3)
             if self.warnings:
                 d["warnings"] = list(self.warnings)
         return d
@@ -303,7 +315,56 @@ def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.Backg
     warnings += tres.warnings
     fit = SensorFit(0.0, 0.0, 0.0, offset_s * 1e3, rmse, overlap, keep, tres.score, tres.peak_ratio,
                     warnings, it)
+    if params.drift_windows >= 2:
+        fit.drift_ppm, fit.offset_spread_ms, fit.time_offset_start_ms = _drift(
+            fa, foreground_points(oth, m_oth, pose, params), offset_s, params)
     return pose, fit
+
+
+def _drift(fa: temporal.Foreground, fb: temporal.Foreground, offset_s: float, params: CalibrationParams,
+           ) -> tuple[float | None, float | None, float | None]:
+    """Clock drift from the offset in consecutive windows of the other sensor's data.
+
+    Returns (drift_ppm, spread_ms, offset_at_first_scan_ms): drift in the simulator's / timesync's sign (the other
+    clock gains drift_ppm: the offset to add shrinks by drift_ppm * 1e-6 per second) and
+    the residual spread of the window offsets about the fitted line, and the fitted
+    offset at the other sensor's first scan. (None, None, None) when
+    fewer than three windows gave a clear estimate or the drift is not clearly above the
+    noise (|slope| < 3 standard errors, or a standard error above drift_max_stderr_ppm).
+    """
+    st = fb.stamps_ns
+    edges = np.linspace(st[0], st[-1], params.drift_windows + 1)
+    t_mid, offs = [], []
+    for k in range(params.drift_windows):
+        sel = (st >= edges[k]) & (st <= edges[k + 1])
+        idx = np.nonzero(sel)[0]
+        if len(idx) < 20:
+            continue
+        pts = np.isin(fb.scan_index, idx)
+        remap = np.full(len(st), -1, dtype=np.int64)
+        remap[idx] = np.arange(len(idx))
+        sub = temporal.Foreground(st[idx], remap[fb.scan_index[pts]], fb.xy[pts])
+        try:
+            r = temporal.foreground_offset(fa, sub, cell=params.cell_m, center_s=offset_s, max_offset_s=0.2,
+                                           min_overlap=0.05)
+        except ValueError:
+            continue
+        if r.score >= 0.2 and not r.warnings:
+            t_mid.append(float(np.mean(st[idx])) / 1e9)
+            offs.append(r.offset_s)
+    if len(offs) < 3:
+        return None, None, None
+    t = np.asarray(t_mid) - t_mid[0]
+    o = np.asarray(offs)
+    slope, icpt = np.polyfit(t, o, 1)
+    res = o - (slope * t + icpt)
+    spread = float(np.sqrt((res ** 2).sum() / (len(o) - 2)))
+    se = spread / float(np.sqrt(((t - t.mean()) ** 2).sum()))
+    # a short recording cannot tell a drift from the estimates' noise: report only a clear one
+    if abs(slope) < 3.0 * se or se * 1e6 > params.drift_max_stderr_ppm:
+        return None, None, None
+    start_s = float(icpt + slope * (st[0] / 1e9 - t_mid[0]))
+    return float(-slope * 1e6), spread * 1e3, start_s * 1e3
 
 
 # ---------------------------------------------------------------------------- moving platforms

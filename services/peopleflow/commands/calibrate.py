@@ -121,9 +121,12 @@ def plot(result: CalibrationResult, recordings: list[SensorRecording], path: str
         for k, rec in enumerate(recordings):
             model = result.backgrounds.get(rec.id) or fit(rec.ranges, rec.angle_min, rec.angle_increment)
             if result.motion == "moving":
-                # no stationary background on a moving platform: show one simultaneous scan
+                # no stationary background on a moving platform: one set of simultaneous
+                # scans (the reference's middle scan and each other's nearest on its clock)
                 import numpy as np
-                i = len(rec.stamps_ns) // 2
+                t_mid = recordings[0].stamps_ns[len(recordings[0].stamps_ns) // 2]
+                off_ns = result.sensors[rec.id].time_offset_ms * 1e6 if after else 0.0
+                i = int(np.argmin(np.abs(rec.stamps_ns + off_ns - t_mid)))
                 r = rec.ranges[i]
                 ok = np.isfinite(r)
                 pts = np.column_stack([r[ok] * np.cos(rec.angles[ok]), r[ok] * np.sin(rec.angles[ok])])
@@ -144,7 +147,8 @@ def plot(result: CalibrationResult, recordings: list[SensorRecording], path: str
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.legend(loc="upper right", markerscale=8)
-    fig.suptitle("background models in the site frame")
+    fig.suptitle("background models in the site frame" if result.motion == "fixed"
+                 else "simultaneous scans in the reference sensor's frame (moving platform)")
     fig.tight_layout()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
