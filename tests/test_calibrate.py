@@ -127,6 +127,11 @@ def test_command_errors(tmp_path, capsys):
     live.write_text('[site]\nname = "x"\n[[sensor]]\nid = "a"\nmodel = "sick_lms1xx"\nsource = "sim"\n')
     assert cli.main(["calibrate", str(live)]) == 2
     assert "recorded source" in capsys.readouterr().err
+    typo = tmp_path / "typo.toml"
+    typo.write_text(live.read_text().replace('"sim"', '"file:bad.toml"') + '[calibration]\nmotoin = "moving"\n')
+    assert cli.main(["calibrate", str(typo)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "typo.toml" in err[0] and "'motoin'" in err[0]
     broken = tmp_path / "cal.json"
     broken.write_text('{"reference": "a", "sensors": {"a": {"x": 0, "y": 0, "yaw": "north", "time_offset_ms": 0}}}')
     with pytest.raises(CalibrationFileError, match="yaw must be a finite number"):

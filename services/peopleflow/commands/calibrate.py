@@ -49,6 +49,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _params(site_params: dict, args: argparse.Namespace) -> CalibrationParams:
+    unknown = sorted(k for k in site_params if k != "file" and k not in CalibrationParams.__dataclass_fields__)
+    if unknown:
+        raise SiteError(f"[calibration]: unknown key {unknown[0]!r} (expected file or one of "
+                        f"{', '.join(CalibrationParams.__dataclass_fields__)})")
     try:
         params = CalibrationParams.from_dict({k: v for k, v in site_params.items() if k != "file"})
     except (TypeError, ValueError) as e:
@@ -159,7 +163,10 @@ def plot(result: CalibrationResult, recordings: list[SensorRecording], path: str
 
 def main(args: argparse.Namespace) -> int:
     site = load_site(args.site)
-    params = _params(site.params("calibration"), args)
+    try:
+        params = _params(site.params("calibration"), args)
+    except SiteError as e:
+        raise SiteError(f"{site.path}: {e}") from None
     out = Path(args.out) if args.out else (site.calibration_file or site.folder / "calibration.json")
     t0 = time.monotonic()
     recordings, stats = load_recordings(site, use_poses=not args.ignore_poses)
