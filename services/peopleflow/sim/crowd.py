@@ -121,7 +121,9 @@ class Crowd:
         grow("fidget", (2, 2))
         grow("pass_side", (), fill=1.0)
         grow("slow_since", ())  # since when a walker has made no headway (s)
-        grow("best_dist", (), fill=math.inf)  # closest to the current goal since then (m)  # +1 / -1: which way round an obstacle in the way  # standing: where each foot rests relative to its neutral place  # how long the other motion state has been holding (s)
+        grow("best_dist", (), fill=math.inf)  # closest to the current goal since then (m)
+        grow("entry", (2,))  # followers: the mouth of the portal they came through
+        grow("has_entry", (), bool, False)  # +1 / -1: which way round an obstacle in the way  # standing: where each foot rests relative to its neutral place  # how long the other motion state has been holding (s)
         self.cap = cap
 
     def _add(self, pos, heading, v_pref, leader_pid, slot, route, exit_portal) -> int:
@@ -157,6 +159,7 @@ class Crowd:
         self.pass_side[i] = 1.0 if self.rng.random() < 0.5 else -1.0
         self.slow_since[i] = self.t
         self.best_dist[i] = math.inf
+        self.has_entry[i] = False
         self.routes.append(list(route))
         self.exit_portal.append(exit_portal)
         self.goal[i] = route[0][:2] if route else pos
@@ -165,7 +168,7 @@ class Crowd:
     def _remove(self, keep: np.ndarray) -> None:
         idx = np.flatnonzero(keep)
         for name in ("pid", "pos", "vel", "heading", "v_pref", "goal", "dwell_until", "goal_since", "leader", "slot",
-                     "feet", "swing_from", "stance", "step_dist", "step_len", "stance_reach", "leg_r", "stopped", "pending", "fidget", "pass_side", "slow_since", "best_dist"):
+                     "feet", "swing_from", "stance", "step_dist", "step_len", "stance_reach", "leg_r", "stopped", "pending", "fidget", "pass_side", "slow_since", "best_dist", "entry", "has_entry"):
             arr = getattr(self, name)
             arr[: len(idx)] = arr[idx]
         self.routes = [self.routes[i] for i in idx]
@@ -237,6 +240,10 @@ class Crowd:
                 p = next(p for p in self.sc.portals if p.name == exit_name)
                 self.routes[i] = [(*p.mouth, 0.0), (*p.spawn, 0.0)]
                 self.goal[i] = p.mouth
+            else:
+                # Out of the portal the way the leader went (its mouth) before joining them.
+                self.entry[i] = next(p for p in self.sc.portals if p.name == portal).mouth
+                self.has_entry[i] = True
             pid = int(self.pid[i])
             events.append(TruthEvent(t, pid, "enter", float(pos[0]), float(pos[1]), heading, portal))
             events.append(TruthEvent(t, pid, "walk", float(pos[0]), float(pos[1]), heading))
@@ -418,6 +425,17 @@ class Crowd:
             target = self._slot_targets(pos[li], lh, self.slot[:n][fol])
             gain = 2.0
             v_des[fol] = vel[li] + gain * (target - pos[fol])
+            # Still inside the portal with a wall between follower and slot (a doorway):
+            # first walk out through the mouth, as the leader did.
+            ent = self.has_entry[:n][fol]
+            if ent.any():
+                reached = np.hypot(*(self.entry[:n][fol] - pos[fol]).T) < 0.6
+                walled = crosses_segments(pos[fol], target, self.sc.world.segments)
+                self.has_entry[fol[ent & reached]] = False
+                go = fol[ent & walled & ~reached]
+                if len(go):
+                    d = self.entry[go] - pos[go]
+                    v_des[go] = d / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-6)[:, None] * self.v_pref[go, None]
             sp = np.hypot(v_des[fol, 0], v_des[fol, 1])
             cap = np.maximum(self.v_pref[:n][fol] * 1.3, 0.3)
             v_des[fol] *= np.minimum(1.0, cap / np.maximum(sp, 1e-6))[:, None]
