@@ -8,13 +8,19 @@
 - Route of a group's leader: own mouth -> optional via point on the walkable floor ->
   optional stop (a favoured spot or a random floor point, `stop_s` seconds) -> target mouth
   -> target spawn point, where the group disappears (exit).
-- Motion: a social-force model (goal attraction with relaxation time 0.5 s, exponential
-  repulsion from other people and from walls/obstacles). Group members keep a slot beside
-  their leader (side by side, ~0.7 m apart) and stand beside them while the leader stops.
+- Motion: a social-force model at 10 Hz (goal attraction with relaxation time 0.5 s,
+  exponential repulsion from other people and from walls/obstacles), with a hard constraint
+  that keeps body centres 0.15 m off walls, a sticky side for passing an obstacle in the way,
+  and a deadlock breaker (no headway for 4 s: a detour via a free point nearby). Between the
+  10 Hz decisions people move at constant velocity, evaluated exactly at the scan times.
+- Groups: members come through the portal one behind the other (out through its mouth) and
+  then keep a slot beside their leader (abreast, ~0.7 m apart), the other side or behind it
+  when a wall is in the way, and stand beside them while the leader stops; they leave with
+  the leader.
 - Gait: each person has two leg circles (radius 0.06-0.08 m). One leg stands still while the
   other swings from behind to `step/2` ahead of the body (smoothstep in the distance walked),
   then they swap: legs alternate and the standing leg stays put. Step length grows with speed
-  (~0.65 m at 1.3 m/s). When a person stops, the feet settle beside each other; standing
+  (~0.65 m at 1.3 m/s); in sharp turns the far foot steps early, so feet stay < ~0.9 m apart. When a person stops, the feet settle beside each other; standing
   people shift their weight now and then (one foot moves a few cm, about every 6 s).
 - Truth state: `walk`/`stop` from the body speed with hysteresis: walk as soon as the speed
   exceeds 0.35 m/s; stop once it stays below 0.2 m/s for 0.3 s (or drops below 0.1 m/s), so
