@@ -504,3 +504,13 @@ def test_crosses_segments():
     p = np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 2.0]])
     q = np.array([[2.0, 0.0], [0.5, 0.0], [2.0, 2.0]])
     assert list(crosses_segments(p, q, wall)) == [True, False, False]
+
+
+def test_streamed_and_in_memory_writes_are_identical(tmp_path: Path):
+    from peopleflow.sim import write_scenario
+
+    a = write_scenario(presets.get("corridor"), 3.0, tmp_path / "a", seed=2).parent
+    b = write_simulation(simulate(presets.get("corridor"), 3.0, seed=2), tmp_path / "b").parent
+    for rel in ("logs/sick.csv", "logs/hokuyo.txt", "truth/tracks.csv", "truth/events.csv", "truth/legs.csv",
+                "truth/calibration.json", "site.toml"):
+        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
