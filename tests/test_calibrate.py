@@ -76,6 +76,16 @@ def test_spatial_temporal_iteration_with_foreground_correspondences():
 
 
 @pytest.mark.slow
+def test_three_sensors():
+    from peopleflow.sim.lidar import SensorSpec
+
+    sc = _scenario("hall")
+    sc.sensors = sc.sensors + [SensorSpec("sick2", "sick_lms1xx", 0.0, -10.5, 0.15, time_offset_ms=-777.0)]
+    doc, truth = _in_memory(sc, 60.0, seed=11)
+    _check(doc, truth, "hall + second SICK seed 11")
+
+
+@pytest.mark.slow
 def test_clock_drift_is_reported_for_a_long_recording():
     drift = 300.0  # ppm: the hokuyo's clock gains 18 ms a minute
     sc = _scenario("corridor", drift_ppm={"hokuyo": drift}, crowd=2.0)
