@@ -175,3 +175,13 @@ def test_simulated_sites(tmp_path, name, seed, overrides, pose, ts_form, duratio
     assert cli.main(["calibrate", str(site), "--out", str(out), "--seed", str(seed)]) == 0
     truth = json.loads((site.parent / "truth" / "calibration.json").read_text())
     _check(json.loads(out.read_text()), truth, f"{name} seed {seed} {ts_form}")
+
+
+def test_long_logs_are_thinned_evenly_while_read():
+    from peopleflow.io.records import Scan
+
+    scans = (Scan(i * 20_000_000, -1.0, 0.01, np.full(201, 3.0, np.float32)) for i in range(5000))
+    rec = SensorRecording.from_scans("a", scans, max_scans=1000)
+    assert 500 <= len(rec.stamps_ns) <= 1000
+    assert len(set(np.diff(rec.stamps_ns).tolist())) == 1  # evenly spaced
+    assert rec.stamps_ns[0] == 0 and rec.ranges.shape == (len(rec.stamps_ns), 201)

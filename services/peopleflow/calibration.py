@@ -59,11 +59,15 @@ class SensorRecording:
 
     @classmethod
     def from_scans(cls, sensor_id: str, scans: Iterable[Scan], pose_guess: Pose | None = None,
-                   source: str = "", range_max: float | None = None) -> SensorRecording:
+                   source: str = "", range_max: float | None = None,
+                   max_scans: int | None = None) -> SensorRecording:
+        """Stack a sensor's scans. With max_scans, a long log is thinned evenly while it is
+        read (every 2nd, then every 4th, ... scan kept), so memory stays bounded."""
         stamps, rows = [], []
         a_min = a_inc = None
         rmax = range_max
         beams = None
+        step, n_seen = 1, 0
         for s in scans:
             if not isinstance(s, Scan):
                 continue
@@ -73,8 +77,14 @@ class SensorRecording:
                     rmax = float(s.range_max)
             if len(s.ranges) != beams:
                 continue  # a scan of another geometry cannot join the stack
+            n_seen += 1
+            if (n_seen - 1) % step:
+                continue
             stamps.append(s.stamp_ns)
             rows.append(np.asarray(s.ranges, dtype=np.float32))
+            if max_scans is not None and len(rows) > max_scans:
+                stamps, rows = stamps[::2], rows[::2]
+                step *= 2
         if not rows:
             raise ValueError(f"sensor {sensor_id!r}: no scans to calibrate from")
         st = np.asarray(stamps, dtype=np.int64)

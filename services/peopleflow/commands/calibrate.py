@@ -46,6 +46,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ignore-poses", action="store_true", help="do not use the site file's poses as initial guesses")
     p.add_argument("--seed", type=int, help="seed of the evolutionary search (default 0)")
     p.add_argument("--no-backgrounds", action="store_true", help="do not save the background models")
+    p.add_argument("--max-scans", type=int, default=30000, metavar="N",
+                   help="per sensor: thin longer logs evenly to at most N scans (memory; default 30000)")
 
 
 def _params(site_params: dict, args: argparse.Namespace) -> CalibrationParams:
@@ -68,7 +70,8 @@ def _params(site_params: dict, args: argparse.Namespace) -> CalibrationParams:
     return params
 
 
-def load_recordings(site, use_poses: bool = True) -> tuple[list[SensorRecording], dict[str, ReadStats]]:
+def load_recordings(site, use_poses: bool = True, max_scans: int | None = None,
+                    ) -> tuple[list[SensorRecording], dict[str, ReadStats]]:
     """Every sensor's scans as arrays; SiteError (one line) when a source cannot be used."""
     from ..io.sources import SourceError, read_sensor
 
@@ -82,7 +85,8 @@ def load_recordings(site, use_poses: bool = True) -> tuple[list[SensorRecording]
             scans = read_sensor(s, report=lambda line: print(line, file=sys.stderr), stats=st)
             pose = (s.pose.x, s.pose.y, s.pose.yaw) if s.pose is not None and (use_poses or i == 0) else None
             rec = SensorRecording.from_scans(s.id, scans, pose_guess=pose, source=s.source,
-                                             range_max=s.range_max if s.range_max > 0 else None)
+                                             range_max=s.range_max if s.range_max > 0 else None,
+                                             max_scans=max_scans)
         except SourceError as e:
             raise SiteError(str(e)) from None
         except ValueError as e:
@@ -169,7 +173,7 @@ def main(args: argparse.Namespace) -> int:
         raise SiteError(f"{site.path}: {e}") from None
     out = Path(args.out) if args.out else (site.calibration_file or site.folder / "calibration.json")
     t0 = time.monotonic()
-    recordings, stats = load_recordings(site, use_poses=not args.ignore_poses)
+    recordings, stats = load_recordings(site, use_poses=not args.ignore_poses, max_scans=args.max_scans)
     if len(recordings) < 2:
         print(f"peopleflow calibrate: {site.path}: one sensor only; nothing to align", file=sys.stderr)
     try:
