@@ -13,6 +13,7 @@ detection AP and the clustering time per frame.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -26,13 +27,18 @@ from peopleflow.algorithms.pipeline import Chain, Params, SensorCal, SensorStage
 from peopleflow.sim import presets
 from peopleflow.sim.simulate import SimResult, iter_simulation, sensor_infos, truth_rows
 
-OBSERVABLE_S = 0.5  # a truth person counts while some sensor hit them within this time
+OBSERVABLE_S = 0.5  # a truth person counts while some sensor saw them within this time ...
+MIN_BEAMS = 3  # ... with at least this many returns in one scan (the contract drops 1-2 point blobs)
+# Truth enter/exit happen at the portals' spawn points, out of view at the far end of a hallway:
+# up to ~3 s of walking from where a sensor first (or last) sees the person.
+EVENT_TOL_MS = 3000.0
 
 
 def simulate_with_visibility(scenario, duration_s: float, seed: int) -> tuple[SimResult, set[tuple[int, int]]]:
-    """simulate(), plus which truth rows are observable: (t_ms, track_id) of people some
-    sensor's beams hit within OBSERVABLE_S (people in closed hallways, or hidden for
-    long, are "don't care" in the second MOTA figure)."""
+    """simulate(), plus which truth rows are observable: (t_ms, track_id) of people whom
+    some sensor's scan hit with MIN_BEAMS returns or more within OBSERVABLE_S (people in
+    the hallways out of view, or hidden for long, are "don't care" in MOTAobs; a person
+    hidden for a moment still counts, so coasting through occlusions is scored)."""
     res = SimResult(scenario=scenario, duration_s=float(duration_s), seed=seed, sensors=sensor_infos(scenario),
                     portals=list(scenario.portals), world=scenario.world, scans={s.id: [] for s in scenario.sensors})
     seen: dict[int, list[float]] = {}
@@ -41,7 +47,8 @@ def simulate_with_visibility(scenario, duration_s: float, seed: int) -> tuple[Si
         res.truth_events.extend(fr.events)
         rows, _ = truth_rows(fr)
         res.truth_tracks.extend(rows)
-        for pid in np.unique(fr.hits[fr.hits > 0]):
+        pids, counts = np.unique(fr.hits[fr.hits > 0], return_counts=True)
+        for pid in pids[counts >= MIN_BEAMS]:
             seen.setdefault(int(pid), []).append(fr.t_ns / 1e9)
     obs = set()
     arrays = {pid: np.array(ts) for pid, ts in seen.items()}
@@ -57,11 +64,23 @@ def simulate_with_visibility(scenario, duration_s: float, seed: int) -> tuple[Si
     return res, obs
 
 
-def chain_for(result, params: Params | None = None) -> Chain:
+def empty_scans(scenario, seed: int, duration_s: float = 20.0) -> dict[str, list]:
+    """The site with nobody in it (commissioning): what the background is learnt from by default."""
+    empty = dataclasses.replace(scenario, arrivals_per_min=0.0, warmup_s=0.0)
+    out: dict[str, list] = {s.id: [] for s in scenario.sensors}
+    for fr in iter_simulation(empty, duration_s, seed + 100_000):
+        out[fr.sensor].append(fr.scan)
+    return out
+
+
+def chain_for(result, params: Params | None = None, background_scans: dict[str, list] | None = None) -> Chain:
+    """The in-process chain with the true calibration; backgrounds fitted on
+    background_scans (default: the run's own scans, as calibrating on the same log)."""
     params = params or Params()
     stages = {}
     for s in result.sensors:
-        stack = np.stack([sc.ranges for sc in result.scans[s.id]])
+        src = background_scans or result.scans
+        stack = np.stack([sc.ranges for sc in src[s.id]])
         bg = fit(stack, s.angle_min, s.angle_increment, range_max=s.range_max, unknown_fraction=0.95)
         det = make_detector("background", params.fusion_table, bg, s.range_max)
         stages[s.id] = SensorStage(s.id, det, SensorCal(s.x, s.y, s.yaw, s.time_offset_ms))
@@ -86,7 +105,7 @@ def evaluate(result, chain: Chain, threshold: float = 0.5, observable: set | Non
     det = ev.detection_ap(truth, dets, threshold)
     tev = [ev.EventRec(e.t_ms, e.track_id, e.event, e.x, e.y, e.portal) for e in result.truth_events]
     hev = [ev.EventRec(e.t_ns / 1_000_000, e.track_id, e.event, e.x, e.y, e.portal) for e in chain.events]
-    es = ev.event_scores(tev, hev)
+    es = ev.event_scores(tev, hev, time_tol_ms=EVENT_TOL_MS)
     return dict(
         mota_obs=mota_obs, mota=mot.mota, motp=mot.motp, idsw=mot.id_switches, fp=mot.false_positives, miss=mot.misses,
         gt=mot.gt, truth_ids=mot.truth_ids, hyp_ids=mot.hyp_ids, state_acc=mot.state_accuracy,
@@ -103,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--crowd", type=float, default=1.0, help="arrival rate factor")
     ap.add_argument("--threshold", type=float, default=0.5)
     ap.add_argument("--out", type=Path, help="write each seed's CSVs below this folder")
+    ap.add_argument("--bg-from-log", action="store_true",
+                    help="learn the backgrounds from the run's own scans (default: from 20 s of the empty site)")
     args = ap.parse_args(argv)
     print(f"{'seed':>4} {'MOTAobs':>7} {'MOTA':>6} {'MOTP':>5} {'IDsw':>4} {'FP':>5} {'miss':>5} {'GT':>6} {'ids t/h':>8} "
           f"{'ent/ex F1':>9} {'w/s F1':>6} {'state':>6} {'AP':>5} {'ms/frame':>8}")
@@ -110,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     for seed in args.seeds:
         sc = presets.get(args.preset, crowd=args.crowd)
         result, observable = simulate_with_visibility(sc, args.duration, seed)
-        chain = chain_for(result)
+        chain = chain_for(result, background_scans=None if args.bg_from_log else empty_scans(sc, seed))
         t0 = time.perf_counter()
         run_scans(chain, result.scans)
         dt = time.perf_counter() - t0

@@ -31,6 +31,7 @@ class ClusterParams:
     two_leg_score: float = 1.0
     prior_gate_m: float = 0.50  # group separation: a person hypothesis this near a prediction is its
     single_leg_cost_m: float = 0.25  # extra cost of explaining a track by one leg, not two
+    exclusive_margin_m: float = 0.15  # a leg goes to a prior at most this farther than its nearest
 
 
 @dataclass
@@ -154,11 +155,13 @@ def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarr
     if priors is not None and len(priors):
         pr = np.asarray(priors, dtype=np.float64).reshape(-1, 2)
         d1 = np.hypot(*(xy[:, None, :] - pr[None, :, :]).transpose(2, 0, 1))  # (L, K)
+        # a leg may only go to a prior about as near as its nearest one: the middle one of
+        # three people abreast must not take a leg of each neighbour as its "pair"
+        ok = d1 <= d1.min(axis=1, keepdims=True) + p.exclusive_margin_m
         cand: list[tuple[float, int, tuple[int, ...]]] = []
-        for i, k in zip(*np.nonzero(d1 <= p.prior_gate_m + 0.5 * p.max_leg_distance_m), strict=True):
-            if d1[i, k] <= p.prior_gate_m:
-                cand.append((float(d1[i, k]) + p.single_leg_cost_m, int(k), (int(i),)))
-        near = [np.flatnonzero(d1[:, k] <= p.prior_gate_m + 0.5 * p.max_leg_distance_m) for k in range(len(pr))]
+        for i, k in zip(*np.nonzero(ok & (d1 <= p.prior_gate_m)), strict=True):
+            cand.append((float(d1[i, k]) + p.single_leg_cost_m, int(k), (int(i),)))
+        near = [np.flatnonzero(ok[:, k] & (d1[:, k] <= p.prior_gate_m + 0.5 * p.max_leg_distance_m)) for k in range(len(pr))]
         for k, idx in enumerate(near):
             for a in range(len(idx)):
                 for b in range(a + 1, len(idx)):

@@ -50,13 +50,13 @@ class TrackerParams:
     confirm_age_s: float = 0.1
     tentative_unseen_s: float = 0.3
     delete_unseen_s: float = 2.5
-    report_unseen_s: float = 0.3  # confirmed tracks unseen longer are not reported (still kept for gap closing)
+    report_unseen_s: float = 0.1  # confirmed tracks unseen longer are not reported (still kept for gap closing)
     coast_decay_s: float = 2.0
     birth_min_score: float = 0.3
     birth_clearance_m: float = 0.60  # no birth this close to an existing track
     merge_m: float = 0.35  # two tracks this close for merge_s are one person
     merge_s: float = 0.8
-    q_accel: float = 3.0  # white-acceleration process noise, m^2/s^3
+    q_accel: float = 1.5  # white-acceleration process noise, m^2/s^3
     r_meas_m: float = 0.08
     init_speed_std: float = 1.0
     stop_speed: float = 0.20
