@@ -56,9 +56,12 @@ def mean_shift(
     h2 = bandwidth * bandwidth
     active = np.ones(n, dtype=bool)
     counts = np.ones(n)
+    s, x, y, ww = si, px, py, pw
     for _ in range(max_iter):
-        sel = active[si]
-        s, x, y, ww = si[sel], px[sel], py[sel], pw[sel]
+        # keep only the pairs of seeds still moving: the work shrinks as seeds converge
+        sel = active[s]
+        if not sel.all():
+            s, x, y, ww = s[sel], x[sel], y[sel], ww[sel]
         dx = x - seeds[s, 0]
         dy = y - seeds[s, 1]
         inside = (dx * dx + dy * dy) <= h2
