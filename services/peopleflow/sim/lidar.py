@@ -11,12 +11,13 @@ Model defaults (`MODELS`), as in the contract:
 - `sick_lms1xx`: 1081 beams, -135..135 deg at 0.25 deg, 25 Hz, range 0.05..20 m, sigma 12 mm;
 - `hokuyo_utm30lx`: 721 beams, -90..90 deg at 0.25 deg, 10 Hz, range 0.023..30 m, sigma 15 mm.
 
-Clock: the reference clock is the true time (`start_epoch_ms + t`). A sensor's clock reads
+Clock: with true time t (s since the start), a sensor's clock reads
 
-    t_sensor = t_ref - time_offset_ms + drift_ppm * 1e-6 * (t_ref - start)   (+ jitter, ms rounding)
+    t_sensor = start_epoch_ms + 1000 t - time_offset_ms + drift_ppm * 1e-6 * 1000 t   (+ jitter, ms rounding)
 
-so `t_ref = t_sensor + time_offset_ms` (the contract's calibration convention) holds exactly
-at the start and to within the drift afterwards. Logging hosts write whole milliseconds,
+The reference sensor has time_offset_ms 0, so relative to the reference clock (drift 0
+unless set) `t_ref = t_sensor + time_offset_ms` (the contract's calibration convention)
+holds exactly at the start and to within the drift afterwards. Logging hosts write whole milliseconds,
 so stamps are rounded to 1 ms after a small Gaussian jitter (`jitter_ms`).
 
 Imperfections (each can be switched off with 0): Gaussian range noise `noise_m`; random
@@ -226,11 +227,15 @@ class Lidar:
         out[far] = r[near] + f * (r[far] - r[near])
         return out
 
+    def clock_ms(self, t_s: float) -> float:
+        """This sensor's clock (ms) at true time t_s (s), without jitter or rounding."""
+        s = self.spec
+        return self.start_epoch_ms + t_s * 1000.0 - s.time_offset_ms + s.drift_ppm * 1e-6 * t_s * 1000.0
+
     def stamp_ns(self, t_s: float) -> int:
         """The sensor clock's stamp (ns, whole ms) of an acquisition at true time t_s (s)."""
         s = self.spec
-        t_ref_ms = self.start_epoch_ms + t_s * 1000.0
-        t_ms = t_ref_ms - s.time_offset_ms + s.drift_ppm * 1e-6 * t_s * 1000.0
+        t_ms = self.clock_ms(t_s)
         if s.jitter_ms > 0:
             t_ms += self.rng.normal(0.0, s.jitter_ms)
         return int(round(t_ms)) * 1_000_000

@@ -5,7 +5,8 @@
 - `simulate(scenario, duration_s, seed=0) -> SimResult` collects everything in memory
   (fine for ~10 minutes of the hall).
 
-A `Frame` holds `t_ns` (true time = reference clock, ns, on the reference log's epoch), the
+A `Frame` holds `t_ns` (true time in ns, `start_epoch_ms` + t: the reference clock unless
+the reference sensor is given a drift), the
 `sensor` id, the `Scan` (its `stamp_ns` on THAT sensor's clock, whole ms), `hits` (per beam,
 the person id whose leg it hit, 0 = none), `events` (truth events since the previous
 frame) and, for frames of the reference sensor only, `truth` (a crowd snapshot: arrays pid,
@@ -114,8 +115,9 @@ def sensor_infos(scenario: Scenario) -> list[SensorInfo]:
             for s in scenario.sensors]
 
 
-def _event_row(e: TruthEvent, epoch_ms: int) -> EventRow:
-    return EventRow(round(epoch_ms + e.t_s * 1000.0, 3), e.track_id, e.event, e.x, e.y, e.angle, e.portal)
+def _event_row(e: TruthEvent, ref: Lidar) -> EventRow:
+    # On the reference clock (exactly the true time unless the reference itself drifts).
+    return EventRow(round(ref.clock_ms(e.t_s), 3), e.track_id, e.event, e.x, e.y, e.angle, e.portal)
 
 
 def iter_simulation(scenario: Scenario, duration_s: float, seed: int = 0,
@@ -157,7 +159,7 @@ def iter_simulation(scenario: Scenario, duration_s: float, seed: int = 0,
             continue
         lid = lidars[k]
         heapq.heappush(heap, (phases[k] + lid.spec.period_s * (i + 1), k, i + 1))
-        events = [_event_row(e, epoch) for e in crowd.advance(t)]
+        events = [_event_row(e, lidars[0]) for e in crowd.advance(t)]
         if lid.spec.scan_drop > 0 and lid.rng.random() < lid.spec.scan_drop:
             pending_events.extend(events)
             continue
