@@ -48,6 +48,10 @@ def main(args: argparse.Namespace) -> int:
             overrides["time_offsets"] = {"hokuyo": args.hokuyo_offset_ms}
         scenario = presets.get(args.site, **overrides)
     elif args.site.endswith(".toml") or Path(args.site).exists():
+        if args.hokuyo_offset_ms is not None:
+            print(f"peopleflow simulate: {args.site}: --hokuyo-offset-ms is for presets; give a sensor "
+                  "time_offset_ms in the site file instead", file=sys.stderr)
+            return 2
         scenario = scenario_from_site(Path(args.site), crowd=overrides.get("crowd"))
     else:
         raise SiteError(f"{args.site}: neither a preset ({', '.join(presets.NAMES)}) nor a site file")
