@@ -514,3 +514,22 @@ def test_streamed_and_in_memory_writes_are_identical(tmp_path: Path):
     for rel in ("logs/sick.csv", "logs/hokuyo.txt", "truth/tracks.csv", "truth/events.csv", "truth/legs.csv",
                 "truth/calibration.json", "site.toml"):
         assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+
+
+def test_site_file_errors_name_the_file(tmp_path: Path):
+    from peopleflow.config import SiteError
+    from peopleflow.sim import scenario_from_site
+
+    base = '[site]\nname = "x"\n[[sensor]]\nid = "a"\nmodel = "sick_lms1xx"\nsource = "sim"\n'
+    cases = {
+        "nopose.toml": base + '[[sensor]]\nid = "b"\nmodel = "hokuyo_utm30lx"\nsource = "sim"\n',
+        "refoffset.toml": base + "time_offset_ms = 5.0\n",
+        "badwalls.toml": base + "[sim]\nwalls = [[1, 2, 3]]\n",
+        "badform.toml": base + '[sim]\nts_form = "unix"\n',
+    }
+    for name, text in cases.items():
+        p = tmp_path / name
+        p.write_text(text)
+        with pytest.raises(SiteError) as err:
+            scenario_from_site(p)
+        assert name in str(err.value) and "\n" not in str(err.value)
