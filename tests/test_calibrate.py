@@ -103,6 +103,12 @@ def test_clock_drift_is_reported_for_a_long_recording():
 def test_command_on_a_written_site_iso_stamps(tmp_path, capsys):
     sc = _scenario("corridor", time_offsets={"hokuyo": -7321.0})
     site = write_simulation(simulate(sc, 60.0, seed=1), tmp_path / "site", ts_form="iso")
+    # the site frame is not the reference sensor's frame here: every pose is composed with it
+    ref_pose = (10.0, 5.0, 0.5)
+    text = site.read_text()
+    assert "pose = { x = 0.000000, y = 0.000000, yaw = 0.000000 }" in text
+    site.write_text(text.replace("pose = { x = 0.000000, y = 0.000000, yaw = 0.000000 }",
+                                 "pose = { x = 10.0, y = 5.0, yaw = 0.5 }", 1))
     out = tmp_path / "out" / "cal.json"
     png = tmp_path / "out" / "fig5.png"
     rc = cli.main(["calibrate", str(site), "--out", str(out), "--plot", str(png)])
@@ -111,11 +117,13 @@ def test_command_on_a_written_site_iso_stamps(tmp_path, capsys):
     assert "hokuyo" in text and "time_offset" in text
     doc = json.loads(out.read_text())
     truth = json.loads((site.parent / "truth" / "calibration.json").read_text())
-    _check(doc, truth, "corridor seed 1 iso")
+    for t in truth["sensors"].values():
+        t["x"], t["y"], t["yaw"] = icp.compose(ref_pose, (t["x"], t["y"], t["yaw"]))
+    _check(doc, truth, "corridor seed 1 iso, site frame moved")
     # the contract's keys, readable back
     cal = read_calibration(out)
     assert set(cal.sensors) == {"sick", "hokuyo"} and cal.reference == "sick"
-    assert doc["sensors"]["sick"] == {"x": 0.0, "y": 0.0, "yaw": 0.0, "time_offset_ms": 0.0}
+    assert doc["sensors"]["sick"] == {"x": 10.0, "y": 5.0, "yaw": 0.5, "time_offset_ms": 0.0}
     # background artefacts with their provenance
     for sid in ("sick", "hokuyo"):
         model, prov = load_background(background_dir(out) / f"{sid}.npz")
