@@ -7,10 +7,13 @@ one scan period.
 
 About the yaw: the URDF's left-to-right yaw is -83.35 deg, while the scans themselves say
 about -87 deg (every straight wall seen by both lasers, fitted alone, gives -86.4 to
--87.7 deg). The nominal values are "not a measured ground truth"; the test therefore
-checks the position against the nominal (10 cm), the yaw against the nominal with a
-4.5 deg tolerance, and that the recovered pose explains the scans better than the
-nominal one does.
+-87.7 deg). The nominal values are "not a measured ground truth", and the rear laser
+shows where the difference lies: the left-to-right AND the left-to-rear poses found both
+match the URDF to 2 cm and 0.5 deg once the left laser's yaw is 0.734 rad instead of
+0.669 (a 3.7 deg error of that one URDF value). The test therefore checks the position
+against the nominal (10 cm), the yaw against the nominal with a 4.5 deg tolerance, that
+the recovered pose explains the scans better than the nominal one does, and that right
+and rear agree on one corrected left yaw.
 """
 
 from __future__ import annotations
@@ -29,7 +32,8 @@ from peopleflow.config import load_site
 
 pytestmark = [pytest.mark.realdata, pytest.mark.slow]
 
-NOMINAL = {"left": (0.842117, 0.229516, 0.669357), "right": (0.862, -0.232019, -0.785398)}
+NOMINAL = {"left": (0.842117, 0.229516, 0.669357), "right": (0.862, -0.232019, -0.785398),
+           "rear": (-0.200683, 0.0023804, 3.09079)}
 REL_NOMINAL = icp.compose(icp.invert(NOMINAL["left"]), NOMINAL["right"])
 
 
@@ -42,6 +46,15 @@ def bag_site(shared_data, tmp_path):
     site.write_text(f'[site]\nname = "neg2"\n'
                     f'[[sensor]]\nid = "left"\nmodel = "laserscan"\nsource = "rosbag:{bag}"\ntopic = "/left_scan"\n'
                     f'[[sensor]]\nid = "right"\nmodel = "laserscan"\nsource = "rosbag:{bag}"\ntopic = "/right_scan"\n')
+    return site
+
+
+@pytest.fixture
+def bag_site3(bag_site):
+    text = bag_site.read_text()
+    bag = text.split('source = "rosbag:')[1].split('"')[0]
+    site = bag_site.with_name("site3.toml")
+    site.write_text(text + f'[[sensor]]\nid = "rear"\nmodel = "laserscan"\nsource = "rosbag:{bag}"\ntopic = "/rear_scan"\n')
     return site
 
 
@@ -70,10 +83,10 @@ def _still_pair_residual(recs, pose) -> float:
     return float(np.median(res))
 
 
-def test_left_to_right_pose_from_the_bag(bag_site, tmp_path, capsys):
+def test_left_to_right_pose_from_the_bag(bag_site3, tmp_path, capsys):
     out = tmp_path / "cal.json"
     png = tmp_path / "cal.png"
-    assert cli.main(["calibrate", str(bag_site), "--out", str(out), "--plot", str(png)]) == 0
+    assert cli.main(["calibrate", str(bag_site3), "--out", str(out), "--plot", str(png)]) == 0
     print(capsys.readouterr().out)
     doc = json.loads(out.read_text())
     assert doc["motion"] == "moving" and doc["reference"] == "left"
@@ -83,8 +96,18 @@ def test_left_to_right_pose_from_the_bag(bag_site, tmp_path, capsys):
     print(f"left->right: found {found}, nominal {REL_NOMINAL}: {dpos * 100:.1f} cm, {math.degrees(dyaw):.2f} deg")
     assert dpos <= 0.10
     assert math.degrees(dyaw) <= 4.5
-    recs, _ = load_recordings(load_site(bag_site))
-    assert _still_pair_residual(recs, found) < _still_pair_residual(recs, REL_NOMINAL)
+    recs, _ = load_recordings(load_site(bag_site3))
+    assert _still_pair_residual(recs[:2], found) < _still_pair_residual(recs[:2], REL_NOMINAL)
+    # right and rear imply the same left yaw (nominal yaw of each minus the relative yaw found)
+    implied = {k: icp.wrap(NOMINAL[k][2] - doc["sensors"][k]["yaw"]) for k in ("right", "rear")}
+    print(f"implied left yaw: {implied} (URDF {NOMINAL['left'][2]})")
+    assert abs(icp.wrap(implied["right"] - implied["rear"])) < math.radians(1.0)
+    left = (NOMINAL["left"][0], NOMINAL["left"][1], implied["right"])
+    for k in ("right", "rear"):
+        rel = icp.compose(icp.invert(left), NOMINAL[k])
+        f = doc["sensors"][k]
+        dp, dy = icp.pose_distance((f["x"], f["y"], f["yaw"]), rel)
+        assert dp < 0.05 and math.degrees(dy) < 1.0, (k, dp, math.degrees(dy))
     assert png.stat().st_size > 10_000
 
 
