@@ -269,9 +269,9 @@ def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.Backg
         # them in the same places at (some) same times
         best = None
         first = 0.0
-        ref_pts = icp.Reference.of(pa)
+        # (the rivals come refined from align; a refit here with the best pose's tuned trim
+        # would drag a low-overlap true pose away again)
         for cand in [pose] + rivals:
-            cand = cand if cand is pose else icp.trimmed_icp(ref_pts, pb, cand, keep=res.keep, max_dist=0.3).pose
             try:
                 tr = temporal.foreground_offset(fa, foreground_points(oth, m_oth, cand, params), cell=params.cell_m,
                                                 max_offset_s=params.max_offset_s, levels=(60.0, 10.0, 1.0, 0.1))
@@ -289,6 +289,7 @@ def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.Backg
             warnings = [w for w in warnings if not w.startswith("ambiguous")] + [
                 w for w in res.warnings if w not in warnings]
             warnings.append("pose chosen among similar fits by the people's movement")
+    pose, res, warnings = _people_pick_local(pa, pb, pose, res, warnings, fa, oth, m_oth, m_ref, params)
     offset_s: float | None = None
     tres = None
     rmse, keep, overlap = res.rmse, res.keep, res.overlap
@@ -329,6 +330,43 @@ def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.Backg
         fit.drift_ppm, fit.offset_spread_ms, fit.time_offset_start_ms = _drift(
             fa, foreground_points(oth, m_oth, pose, params), offset_s, params)
     return pose, fit
+
+
+def _people_pick_local(pa: np.ndarray, pb: np.ndarray, pose: Pose, res: icp.AlignResult, warnings: list[str],
+                       fa: temporal.Foreground, oth: SensorRecording, m_oth: bg.BackgroundModel,
+                       m_ref: bg.BackgroundModel, params: CalibrationParams,
+                       ) -> tuple[Pose, icp.AlignResult, list[str]]:
+    """Nearby local minima of the trimmed ICP (other trims converge elsewhere, e.g. a
+    corridor's walls a mount's depth apart): the people's movement picks among them."""
+    ref_pts = icp.Reference.of(pa)
+    mn = icp.line_normals(pb)
+    local: list[Pose] = []
+    for k in (0.1, 0.2, 0.3, 0.45):
+        q = icp.trimmed_icp(ref_pts, pb, pose, keep=k, max_dist=0.3, mov_normals=mn).pose
+        if all(icp.pose_distance(q, o)[0] > 0.05 or icp.pose_distance(q, o)[1] > math.radians(0.5)
+               for o in [pose, *local]):
+            local.append(q)
+    if not local:
+        return pose, res, warnings
+
+    def score(p: Pose) -> float:
+        try:
+            tr = temporal.foreground_offset(fa, foreground_points(oth, m_oth, p, params), cell=params.cell_m,
+                                            max_offset_s=params.max_offset_s, levels=(60.0, 10.0, 1.0, 0.1))
+        except ValueError:
+            return 0.0
+        return tr.score if tr.cells >= 5 else 0.0
+
+    base = score(pose)
+    cands = sorted(((score(q), q) for q in local), key=lambda t: -t[0])
+    if cands[0][0] > base + 0.05:
+        res = icp.align(pa, pb, init=cands[0][1], search_near_init=False, ref_view=_views(m_ref),
+                        mov_view=icp.View(m_oth.angle_min, m_oth.angle_increment, m_oth.mean),
+                        seed=params.seed, tune=params.tune)
+        warnings = warnings + [f"ICP had another minimum {icp.pose_distance(res.pose, pose)[0] * 100:.0f} cm away; "
+                               "the people's movement chose"]
+        return res.pose, res, warnings
+    return pose, res, warnings
 
 
 def _drift(fa: temporal.Foreground, fb: temporal.Foreground, offset_s: float, params: CalibrationParams,

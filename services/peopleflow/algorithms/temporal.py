@@ -295,6 +295,7 @@ def foreground_offset(
     min_overlap: float = 0.3,
     max_offset_s: float | None = None,
     center_s: float | None = None,
+    min_cells_warn: int = 20,
 ) -> OffsetResult:
     """Clock offset (t_ref = t_other + offset) from two sensors' foreground in one frame.
 
@@ -310,6 +311,9 @@ def foreground_offset(
     sb = _Signal(tb, b[1], b[2], np.ones(len(b[1])), ncells)
     res = _search(sa, sb, levels, min_overlap, max_offset_s, center_s)
     res.cells = ncells
+    if ncells < min_cells_warn:
+        res.warnings.append(f"little shared movement ({ncells} grid cells seen moving by both): the offset "
+                            "may be off by tens of ms; record longer or busier")
     return res
 
 
