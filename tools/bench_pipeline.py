@@ -19,13 +19,12 @@ import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
-from bench_replay import tree_rss_kb
+from bench_replay import run_sampled
 from peopleflow import messages
 from peopleflow.bus import Bus, free_loopback_endpoint
 from peopleflow.config import load_site
@@ -47,23 +46,8 @@ def simulate(folder: Path, seconds: float, seed: int) -> Path:
 def fast_run(site: Path, out: Path, seconds: float) -> None:
     env = dict(os.environ, PEOPLEFLOW_BUS=free_loopback_endpoint())
     argv = [sys.executable, "-m", "peopleflow.cli", "run", str(site), "--out", str(out), "--fast"]
-    t = time.time()
-    proc = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    peak, per_process = 0, {}
-    stop = threading.Event()
-
-    def sample() -> None:
-        nonlocal peak
-        while not stop.is_set():
-            peak = max(peak, tree_rss_kb(proc.pid, per_process))
-            time.sleep(0.5)
-
-    th = threading.Thread(target=sample, daemon=True)
-    th.start()
-    _, err = proc.communicate()
-    wall = time.time() - t
-    stop.set()
-    th.join()
+    run = run_sampled(argv, env)
+    proc, err, wall, peak, per_process = run.proc, run.err, run.wall, run.peak_kb, run.per_process
     if proc.returncode != 0:
         print(err[-4000:], file=sys.stderr)
         raise SystemExit(f"run --fast failed with status {proc.returncode}")

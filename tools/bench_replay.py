@@ -18,6 +18,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +77,39 @@ def tree_rss_kb(root_pid: int, per_process: dict[str, int] | None = None) -> int
     return total
 
 
+@dataclass
+class SampledRun:
+    proc: subprocess.Popen
+    err: str
+    wall: float
+    peak_kb: int
+    samples: list[tuple[float, int]]  # (seconds since start, RSS of the tree in kB)
+    per_process: dict[str, int]  # service name -> its peak RSS in kB
+
+
+def run_sampled(argv: list[str], env: dict[str, str], period_s: float = 0.5) -> SampledRun:
+    """Run a command to its end, sampling the RSS of its process tree."""
+    t = time.time()
+    proc = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    run = SampledRun(proc, "", 0.0, 0, [], {})
+    stop = threading.Event()
+
+    def sample() -> None:
+        while not stop.is_set():
+            rss = tree_rss_kb(proc.pid, run.per_process)
+            run.peak_kb = max(run.peak_kb, rss)
+            run.samples.append((time.time() - t, rss))
+            time.sleep(period_s)
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    _, run.err = proc.communicate()
+    run.wall = time.time() - t
+    stop.set()
+    th.join()
+    return run
+
+
 def steady_rate(out: Path) -> tuple[int, float]:
     """Scans in the capture and the rate between the first and the last one recorded (start-up excluded)."""
     from mcap.reader import make_reader
@@ -108,25 +142,8 @@ def main() -> int:
         argv = [sys.executable, "-m", "peopleflow.cli", "run", str(site), "--out", str(folder / "out"), "--fast"]
         if not args.full:
             argv.append("--record-only")
-        t = time.time()
-        proc = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        peak, samples, per_process = 0, [], {}
-        stop = threading.Event()
-
-        def sample() -> None:
-            nonlocal peak
-            while not stop.is_set():
-                rss = tree_rss_kb(proc.pid, per_process)
-                peak = max(peak, rss)
-                samples.append((time.time() - t, rss))
-                time.sleep(0.5)
-
-        th = threading.Thread(target=sample, daemon=True)
-        th.start()
-        _, err = proc.communicate()
-        wall = time.time() - t
-        stop.set()
-        th.join()
+        run = run_sampled(argv, env)
+        proc, err, wall, peak, samples, per_process = run.proc, run.err, run.wall, run.peak_kb, run.samples, run.per_process
         if proc.returncode != 0:
             print(err, file=sys.stderr)
             print(f"run failed with status {proc.returncode}")
