@@ -10,25 +10,9 @@ import pytest
 from busutil import free_port, isolated_env, memory_site, python, unique_site_name
 from message_examples import examples
 from peopleflow import messages
-from peopleflow.bus import Bus, Keys
+from peopleflow.bus import Bus
 
 HERE = Path(__file__).resolve().parent
-
-
-def key_for(keys: Keys, kind: str, msg: dict) -> str:
-    return {
-        "scan": keys.scan(msg.get("sensor", "x")),
-        "odometry": keys.odom(msg.get("sensor", "x")),
-        "foreground": keys.foreground(msg.get("sensor", "x")),
-        "background": keys.background(msg.get("sensor", "x")),
-        "detections": keys.detections,
-        "tracks": keys.tracks,
-        "event": keys.events(msg.get("event", "x")),
-        "calibration": keys.calibration,
-        "status": keys.status(msg.get("service", "x")),
-        "flow": keys.flow(msg.get("service", "x")),
-        "end": keys.end(msg.get("source", "x")),
-    }[kind]
 
 
 @pytest.fixture
@@ -47,8 +31,8 @@ async def test_two_processes_exchange_every_message_kind(bus_env):
         try:
             assert not await bus.wait_for_services(["echo"], timeout=20), "echo peer never came up"
             sent = {}
-            for kind, msg in examples().items():
-                key = key_for(bus.keys, kind, msg)
+            for msg in examples().values():
+                key = bus.keys.of(msg)
                 bus.publisher(key).put(msg)
                 sent[key[len(bus.keys.root) + 1:]] = msg
             got = {}

@@ -23,22 +23,6 @@ from peopleflow.services.recorder import kind_of_key
 from recorder_util import scan_payloads, start_recorder, write_site
 
 
-def key_for(keys, kind: str, msg: dict) -> str:
-    return {
-        "scan": keys.scan(msg.get("sensor", "x")),
-        "odometry": keys.odom(msg.get("sensor", "x")),
-        "foreground": keys.foreground(msg.get("sensor", "x")),
-        "background": keys.background(msg.get("sensor", "x")),
-        "detections": keys.detections,
-        "tracks": keys.tracks,
-        "event": keys.events(msg.get("event", "x")),
-        "calibration": keys.calibration,
-        "status": keys.status(msg.get("service", "x")),
-        "flow": keys.flow(msg.get("service", "x")),
-        "end": keys.end("someone"),
-    }[kind]
-
-
 def test_kind_of_key_follows_the_bus_layout():
     assert kind_of_key("sensor/sick/scan") == "scan"
     assert kind_of_key("sensor/sick/odom") == "odometry"
@@ -66,8 +50,8 @@ async def test_every_kind_is_recorded_on_its_channel_with_its_schema(tmp_path, m
         try:
             assert not await bus.wait_for_services(["recorder"], timeout=30), "recorder never came up"
             sent: dict[str, bytes] = {}
-            for kind, msg in examples().items():
-                key = key_for(bus.keys, kind, msg)
+            for msg in examples().values():
+                key = bus.keys.of(msg)
                 payload = messages.encode(msg)
                 bus.publisher(key).put_bytes(payload)
                 sent[key] = payload
@@ -92,7 +76,7 @@ async def test_every_kind_is_recorded_on_its_channel_with_its_schema(tmp_path, m
             by_topic.setdefault(ch.topic, []).append(m.data)
         channels = {ch.topic: ch for ch in summary.channels.values()}
     for kind, msg in examples().items():
-        key = key_for(bus.keys, kind, msg)
+        key = bus.keys.of(msg)
         ch = channels[key]
         assert ch.message_encoding == "msgpack"
         sch = summary.schemas[ch.schema_id]

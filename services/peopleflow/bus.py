@@ -93,6 +93,20 @@ class Keys:
     def alive(self, service: str = "*") -> str:
         return f"{self.root}/alive/{service}"
 
+    def of(self, msg: dict[str, Any]) -> str:
+        """The key a message of its kind is published on (the layout above)."""
+        kind = msg["kind"]
+        if kind in ("scan", "odometry", "foreground", "background"):
+            part = {"scan": "scan", "odometry": "odom", "foreground": "foreground", "background": "background"}[kind]
+            return f"{self.root}/sensor/{msg['sensor']}/{part}"
+        if kind == "event":
+            return self.events(msg["event"])
+        if kind in ("status", "flow"):
+            return f"{self.root}/{kind}/{msg['service']}"
+        if kind == "end":
+            return self.end(msg["source"])
+        return f"{self.root}/{kind}"
+
     @property
     def everything(self) -> str:
         return f"{self.root}/**"
