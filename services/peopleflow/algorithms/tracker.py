@@ -53,9 +53,11 @@ class TrackerParams:
     report_unseen_s: float = 0.1  # confirmed tracks unseen longer are not reported (still kept for gap closing)
     coast_decay_s: float = 2.0
     birth_min_score: float = 0.3
-    birth_clearance_m: float = 0.60  # no birth this close to an existing track
+    birth_clearance_m: float = 1.00  # no birth of a one-leg detection this close to a track
+    birth_clearance_pair_m: float = 0.50  # ... of a two-leg detection
     merge_m: float = 0.35  # two tracks this close for merge_s are one person
     merge_s: float = 0.8
+    merge_legs_m: float = 0.6  # ... or this close while each is seen with one leg only
     q_accel: float = 1.5  # white-acceleration process noise, m^2/s^3
     r_meas_m: float = 0.08
     init_speed_std: float = 1.0
@@ -283,7 +285,10 @@ class Tracker:
         for j, d in enumerate(dets):
             if j in used or d.score < p.birth_min_score:
                 continue
-            if any(math.hypot(tr.x[0] - d.x, tr.x[1] - d.y) < p.birth_clearance_m for tr in self.tracks):
+            # a lone leg near a track is mostly that person's other leg (or a neighbour's):
+            # only a detection with both legs may start a track close to another
+            clear = p.birth_clearance_m if len(d.legs) < 2 else p.birth_clearance_pair_m
+            if any(math.hypot(tr.x[0] - d.x, tr.x[1] - d.y) < clear for tr in self.tracks):
                 continue
             born = self._new(d, t)
             born.id = self.next_id
@@ -345,7 +350,10 @@ class Tracker:
         for a in range(len(conf)):
             for b in range(a + 1, len(conf)):
                 ta, tb = conf[a], conf[b]
-                close = math.hypot(ta.x[0] - tb.x[0], ta.x[1] - tb.x[1]) < p.merge_m
+                d = math.hypot(ta.x[0] - tb.x[0], ta.x[1] - tb.x[1])
+                # one person split in two: each track lives on one of his legs
+                one_each = len(ta.legs) <= 1 and len(tb.legs) <= 1 and ta.seen_now and tb.seen_now
+                close = d < p.merge_m or (one_each and d < p.merge_legs_m)
                 young = tb if tb.first_t > ta.first_t else ta
                 if close:
                     if young.near_since is None:
