@@ -27,10 +27,11 @@ from eval_sim import chain_for, empty_scans, evaluate, simulate_with_visibility 
 from peopleflow.algorithms.pipeline import run_scans  # noqa: E402
 from peopleflow.sim import presets  # noqa: E402
 
-# Floors this chain holds on the short run below (its figures: MOTAobs ~0.92, enter/exit F1
-# ~0.83, walk/stop accuracy ~0.98 on seed 5). The targets on longer, busier runs
-# are MOTA >= 0.9, F1 >= 0.9, accuracy >= 0.95; tools/eval_sim.py prints those figures.
-MOTA_MIN, ENTER_EXIT_F1_MIN, STATE_ACC_MIN = 0.88, 0.75, 0.95
+# The targets: MOTA >= 0.9 at 0.5 m, enter/exit F1 >= 0.9, walk/stop accuracy >= 0.95.
+# The short run has only ~20 enter/exit events, so its F1 moves in steps of ~0.05: it is held
+# to 0.8 here and to the target over several long seeds in the slow test below.
+MOTA_MIN, STATE_ACC_MIN = 0.90, 0.95
+SHORT_RUN_ENTER_EXIT_F1_MIN, ENTER_EXIT_F1_MIN = 0.80, 0.90
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +46,7 @@ def hall_run():
 def test_sim_hall_tracking_figures(hall_run):
     _, chain, m = hall_run
     assert m["mota_obs"] >= MOTA_MIN, m
-    assert m["enter_exit_f1"] >= ENTER_EXIT_F1_MIN, m
+    assert m["enter_exit_f1"] >= SHORT_RUN_ENTER_EXIT_F1_MIN, m
     assert m["state_acc"] >= STATE_ACC_MIN, m
     assert m["motp"] < 0.15, m
     assert m["hyp_ids"] <= 2 * m["truth_ids"], m  # ID churn stays bounded
@@ -72,6 +73,22 @@ def test_sim_hall_outputs_follow_the_contract(hall_run):
             state_events.setdefault(e.track_id, e.event)
     assert state_events == first_state
     assert all(e.portal for e in chain.events if e.event in ("enter", "exit"))
+
+
+@pytest.mark.slow
+def test_sim_hall_targets_over_several_seeds():
+    rows = []
+    for seed in (1, 2, 3, 4):
+        sc = presets.get("hall")
+        result, observable = simulate_with_visibility(sc, 180.0, seed)
+        chain = chain_for(result, background_scans=empty_scans(sc, seed))
+        run_scans(chain, result.scans)
+        rows.append(evaluate(result, chain, 0.5, observable))
+    mean = {k: sum(r[k] for r in rows) / len(rows) for k in ("mota_obs", "enter_exit_f1", "state_acc")}
+    assert mean["mota_obs"] >= MOTA_MIN, rows
+    assert mean["enter_exit_f1"] >= ENTER_EXIT_F1_MIN, rows
+    assert mean["state_acc"] >= STATE_ACC_MIN, rows
+    assert min(r["mota_obs"] for r in rows) >= MOTA_MIN - 0.03, rows
 
 
 @pytest.mark.realdata
