@@ -13,6 +13,11 @@ vectorised operations over that pair list (weighted sums with np.bincount) inste
 a Python loop over seeds and a tree query per seed and iteration. A seed that would
 drift farther than (reach - 1) bandwidths is the rare case where this differs from the
 exact algorithm; tools/bench_meanshift.py checks the agreement with scikit-learn.
+
+Small inputs (one frame's leg points: ~50; its legs: ~6) take a dense path instead: the
+(seed, point) distance matrix of the moving seeds against all points, a matrix product
+for the sums, and the mode merging in plain Python. For a few dozen points the pair list,
+the k-d trees and np.unique cost more in call overhead than the arithmetic itself.
 """
 
 from __future__ import annotations
@@ -43,6 +48,8 @@ def mean_shift(
         raise ValueError("bandwidth must be positive")
     w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64)
     tol = bandwidth * 1e-3 if tol is None else tol
+    if n <= DENSE_MAX:
+        return _mean_shift_dense(p, bandwidth, w, max_iter, tol)
     tree = cKDTree(p)
     pairs = tree.query_pairs(reach * bandwidth, output_type="ndarray")
     # both directions plus each point with itself: (seed i, point j)
@@ -82,6 +89,115 @@ def mean_shift(
     centres = _merge_modes(seeds, counts, bandwidth)
     labels = cKDTree(centres).query(p)[1]
     return labels.astype(np.int64), centres
+
+
+DENSE_MAX = 256  # up to this many points the dense path is faster (bench_meanshift.py)
+
+
+def _mean_shift_dense(p: np.ndarray, bandwidth: float, w: np.ndarray, max_iter: int, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """The same iteration over a dense (seeds x points) matrix, for small n.
+
+    Points and seeds are complex numbers so one subtraction and one abs give every
+    distance, and one complex matrix product gives every seed's weight and weighted sum.
+    All seeds move together until the largest shift is below tol (a converged seed of a
+    flat kernel moves no more: its set of points inside stays the same).
+    """
+    n = len(p)
+    if n <= PY_MAX:
+        return _mean_shift_py(p, bandwidth, w, max_iter, tol)
+    z = p[:, 0] + 1j * p[:, 1]
+    wz = np.empty((n, 2), dtype=np.complex128)
+    wz[:, 0] = w
+    wz[:, 1] = w * z
+    s = z.copy()
+    zrow = z[None, :]
+    for _ in range(max_iter):
+        inside = np.abs(s[:, None] - zrow) <= bandwidth
+        sums = inside @ wz
+        sw = sums[:, 0]
+        if not (sw.real > 0).all():  # a seed with no point left inside stays where it is
+            ok = sw.real > 0
+            new = np.where(ok, sums[:, 1] / np.where(ok, sw, 1.0), s)
+        else:
+            new = sums[:, 1] / sw
+        done = np.abs(new - s).max() < tol
+        s = new
+        if done:
+            break
+    counts = (np.abs(s[:, None] - zrow) <= bandwidth).sum(axis=1)
+    seeds = np.column_stack([s.real, s.imag])
+    centres = _merge_modes_small(seeds, counts.astype(np.float64), bandwidth)
+    if len(centres) == 1:
+        return np.zeros(n, dtype=np.int64), centres
+    c = centres[:, 0] + 1j * centres[:, 1]
+    return np.abs(z[:, None] - c[None, :]).argmin(axis=1).astype(np.int64), centres
+
+
+PY_MAX = 12  # up to this many points plain Python beats numpy's per-call overhead
+
+
+def _mean_shift_py(p: np.ndarray, bandwidth: float, w: np.ndarray, max_iter: int, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Mean shift of a handful of points (a frame's legs) in plain Python."""
+    xs, ys, ws = p[:, 0].tolist(), p[:, 1].tolist(), w.tolist()
+    n = len(xs)
+    h2, tol2 = bandwidth * bandwidth, tol * tol
+    sx, sy = list(xs), list(ys)
+    counts = [1.0] * n
+    pts = list(zip(xs, ys, ws, strict=True))
+    for i in range(n):
+        x, y = sx[i], sy[i]
+        for _ in range(max_iter):
+            a = b = c = 0.0
+            k = 0
+            for px, py, pw in pts:
+                if (px - x) ** 2 + (py - y) ** 2 <= h2:
+                    a += pw
+                    b += pw * px
+                    c += pw * py
+                    k += 1
+            if a <= 0:
+                break
+            nx, ny = b / a, c / a
+            counts[i] = k
+            moved = (nx - x) ** 2 + (ny - y) ** 2
+            x, y = nx, ny
+            if moved < tol2:
+                break
+        sx[i], sy[i] = x, y
+    seeds = np.column_stack([sx, sy])
+    centres = _merge_modes_small(seeds, np.asarray(counts, dtype=np.float64), bandwidth)
+    labels = [0] * n
+    if len(centres) > 1:
+        cl = centres.tolist()
+        for j in range(n):
+            labels[j] = min(range(len(cl)), key=lambda k: (xs[j] - cl[k][0]) ** 2 + (ys[j] - cl[k][1]) ** 2)
+    return np.asarray(labels, dtype=np.int64), centres
+
+
+def _merge_modes_small(modes: np.ndarray, counts: np.ndarray, bandwidth: float) -> np.ndarray:
+    """_merge_modes in plain Python (same result) for a few dozen modes."""
+    kk = np.round(modes / (bandwidth * 1e-2)).astype(np.int64)  # as the vectorised version
+    first: dict[tuple[int, int], int] = {}
+    best: dict[tuple[int, int], float] = {}
+    cs = counts.tolist()
+    for i, key in enumerate(zip(kk[:, 0].tolist(), kk[:, 1].tolist(), strict=True)):
+        c = cs[i]
+        if key in first:
+            if c > best[key]:
+                best[key] = c
+        else:
+            first[key] = i
+            best[key] = c
+    ml = modes.tolist()
+    uniq = [(-best[k], ml[i][0], ml[i][1]) for k, i in first.items()]
+    uniq.sort()  # densest first, then by x, y (as np.lexsort there)
+    h2 = bandwidth * bandwidth
+    kept: list[tuple[float, float]] = []
+    for _c, x, y in uniq:
+        # a mode within the bandwidth of a denser KEPT one goes (greedy, as _merge_modes)
+        if all((x - a) ** 2 + (y - b) ** 2 > h2 for a, b in kept):
+            kept.append((x, y))
+    return np.array(kept, dtype=np.float64)
 
 
 def _merge_modes(modes: np.ndarray, counts: np.ndarray, bandwidth: float) -> np.ndarray:
