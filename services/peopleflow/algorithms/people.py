@@ -14,6 +14,7 @@ only the rest are grouped by mean shift.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -69,12 +70,19 @@ def cluster_legs(
     cx = np.bincount(labels, pts[:, 0], minlength=k)
     cy = np.bincount(labels, pts[:, 1], minlength=k)
     ss = np.bincount(labels, sc, minlength=k)
+    keep = np.flatnonzero(n >= p.min_leg_points)
+    # which sensors saw each leg: one bincount per sensor, not np.unique per leg
+    seen: list[list[str]] = [[] for _ in range(k)]
+    if sensor_of is not None and sensor_names:
+        so = np.asarray(sensor_of)
+        for j, name in enumerate(sensor_names):
+            for i in np.flatnonzero(np.bincount(labels[so == j], minlength=k)).tolist():
+                seen[i].append(name)
+    nl, xl, yl, sl = n.tolist(), cx.tolist(), cy.tolist(), ss.tolist()
     legs = []
-    for i in np.flatnonzero(n >= p.min_leg_points):
-        sensors: frozenset[str] = frozenset()
-        if sensor_of is not None and sensor_names:
-            sensors = frozenset(sensor_names[j] for j in np.unique(sensor_of[labels == i]))
-        legs.append(Leg(cx[i] / n[i], cy[i] / n[i], int(n[i]), ss[i] / n[i], sensors))
+    for i in keep.tolist():
+        m = nl[i]
+        legs.append(Leg(xl[i] / m, yl[i] / m, int(m), sl[i] / m, frozenset(seen[i])))
     return legs
 
 
@@ -85,7 +93,7 @@ def _split_group(idx: list[int], xy: np.ndarray, max_d: float) -> list[list[int]
         return [idx]
     if len(idx) == 2:
         a, b = idx
-        return [idx] if np.hypot(*(xy[a] - xy[b])) <= max_d else [[a], [b]]
+        return [idx] if math.hypot(xy[a, 0] - xy[b, 0], xy[a, 1] - xy[b, 1]) <= max_d else [[a], [b]]
     sub = xy[idx]
     d = np.hypot(*(sub[:, None, :] - sub[None, :, :]).transpose(2, 0, 1))
     n = len(idx)
@@ -128,12 +136,13 @@ def _split_group(idx: list[int], xy: np.ndarray, max_d: float) -> list[list[int]
 
 def _person(legs: list[Leg], members: list[int], p: ClusterParams, prior: int = -1) -> Person:
     ls = [legs[i] for i in members]
-    x = float(np.mean([lg.x for lg in ls]))
-    y = float(np.mean([lg.y for lg in ls]))
-    base = p.two_leg_score if len(ls) >= 2 else p.one_leg_score
-    score = base * float(np.mean([lg.score for lg in ls]))
+    m = len(ls)
+    x = sum(lg.x for lg in ls) / m
+    y = sum(lg.y for lg in ls) / m
+    base = p.two_leg_score if m >= 2 else p.one_leg_score
+    score = base * (sum(lg.score for lg in ls) / m)
     sensors = frozenset().union(*[lg.sensors for lg in ls])
-    return Person(x, y, score, [(lg.x, lg.y) for lg in ls], sensors, prior)
+    return Person(float(x), float(y), float(score), [(lg.x, lg.y) for lg in ls], sensors, prior)
 
 
 def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarray | None = None) -> list[Person]:
@@ -161,14 +170,16 @@ def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarr
         cand: list[tuple[float, int, tuple[int, ...]]] = []
         for i, k in zip(*np.nonzero(ok & (d1 <= p.prior_gate_m)), strict=True):
             cand.append((float(d1[i, k]) + p.single_leg_cost_m, int(k), (int(i),)))
+        xyl, prl = xy.tolist(), pr.tolist()
         near = [np.flatnonzero(ok[:, k] & (d1[:, k] <= p.prior_gate_m + 0.5 * p.max_leg_distance_m)) for k in range(len(pr))]
         for k, idx in enumerate(near):
             for a in range(len(idx)):
                 for b in range(a + 1, len(idx)):
                     i, j = int(idx[a]), int(idx[b])
-                    if np.hypot(*(xy[i] - xy[j])) > p.max_leg_distance_m:
+                    (xi, yi), (xj, yj) = xyl[i], xyl[j]
+                    if math.hypot(xi - xj, yi - yj) > p.max_leg_distance_m:
                         continue
-                    c = float(np.hypot(*(0.5 * (xy[i] + xy[j]) - pr[k])))
+                    c = math.hypot(0.5 * (xi + xj) - prl[k][0], 0.5 * (yi + yj) - prl[k][1])
                     if c <= p.prior_gate_m:
                         cand.append((c, k, (i, j)))
         cand.sort()
@@ -182,8 +193,11 @@ def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarr
     rest = np.flatnonzero(free)
     if len(rest):
         labels, _ = mean_shift(xy[rest], p.person_bandwidth_m)
-        for lab in np.unique(labels):
-            members = [int(i) for i in rest[labels == lab]]
+        groups: dict[int, list[int]] = {}
+        for i, lab in zip(rest.tolist(), labels.tolist(), strict=True):
+            groups.setdefault(lab, []).append(i)
+        for lab in sorted(groups):
+            members = groups[lab]
             for grp in _split_group(members, xy, p.max_leg_distance_m):
                 people.append(_person(legs, grp, p))
     return people

@@ -97,8 +97,8 @@ class TrackOut:
 @dataclass
 class _Track:
     id: int
-    x: np.ndarray  # [px, py, vx, vy]
-    P: np.ndarray
+    x: list[float]  # [px, py, vx, vy]
+    P: tuple[float, float, float]  # per-axis covariance: pos var, pos-vel cov, vel var
     first_t: float
     first_xy: tuple[float, float]
     last_t: float
@@ -140,33 +140,41 @@ class Tracker:
         assert self.t0_ns is not None
         return self.t0_ns + int(round(t * 1e9))
 
+    # The filter's two axes are independent and alike (diagonal start, per-axis process noise,
+    # measurement noise r^2 I): one 2x2 covariance (pos var, pos-vel cov, vel var) serves both,
+    # and the Kalman step is a few float operations instead of 4x4 numpy products.
     def _predict(self, tr: _Track, dt: float) -> None:
         if dt <= 0:
             return
         p = self.p
-        F = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64)
         q = p.q_accel
-        Q = q * np.array(
-            [[dt**3 / 3, 0, dt**2 / 2, 0], [0, dt**3 / 3, 0, dt**2 / 2], [dt**2 / 2, 0, dt, 0], [0, dt**2 / 2, 0, dt]]
-        )
-        tr.x = F @ tr.x
-        tr.P = F @ tr.P @ F.T + Q
+        a, b, c = tr.P
+        tr.P = (a + 2 * dt * b + dt * dt * c + q * dt**3 / 3, b + dt * c + q * dt * dt / 2, c + q * dt)
+        x = tr.x
+        x[0] += dt * x[2]
+        x[1] += dt * x[3]
         unseen = self.t - tr.last_t if self.t is not None else 0.0
         if unseen > 0.3 and p.coast_decay_s > 0:
-            tr.x[2:] *= math.exp(-dt / p.coast_decay_s)
+            f = math.exp(-dt / p.coast_decay_s)
+            x[2] *= f
+            x[3] *= f
 
-    def _update(self, tr: _Track, z: np.ndarray) -> None:
-        r2 = self.p.r_meas_m**2
-        H = np.array([[1, 0, 0, 0], [0, 1, 0, 0]], dtype=np.float64)
-        S = H @ tr.P @ H.T + r2 * np.eye(2)
-        K = tr.P @ H.T @ np.linalg.inv(S)
-        tr.x = tr.x + K @ (z - H @ tr.x)
-        tr.P = (np.eye(4) - K @ H) @ tr.P
+    def _update(self, tr: _Track, zx: float, zy: float) -> None:
+        a, b, c = tr.P
+        s = a + self.p.r_meas_m**2
+        k0, k1 = a / s, b / s
+        x = tr.x
+        ix, iy = zx - x[0], zy - x[1]
+        x[0] += k0 * ix
+        x[1] += k0 * iy
+        x[2] += k1 * ix
+        x[3] += k1 * iy
+        tr.P = ((1 - k0) * a, (1 - k0) * b, c - k1 * b)
 
     def _new(self, person: Person, t: float) -> _Track:
         p = self.p
-        P = np.diag([p.r_meas_m**2, p.r_meas_m**2, p.init_speed_std**2, p.init_speed_std**2])
-        tr = _Track(0, np.array([person.x, person.y, 0.0, 0.0]), P, t, (person.x, person.y), t, (person.x, person.y))
+        P = (p.r_meas_m**2, 0.0, p.init_speed_std**2)
+        tr = _Track(0, [float(person.x), float(person.y), 0.0, 0.0], P, t, (person.x, person.y), t, (person.x, person.y))
         tr.legs = list(person.legs)
         tr.hist.append((t, person.x, person.y))
         tr.state_since = t
@@ -175,17 +183,24 @@ class Tracker:
 
     def _speed(self, tr: _Track) -> float:
         """Least-squares speed of the detections over the last window (robust to gait sway)."""
-        h = [e for e in tr.hist if e[0] >= tr.last_t - self.p.speed_window_s]
-        if len(h) < 3 or h[-1][0] - h[0][0] < 0.25 * self.p.speed_window_s:
+        lo = tr.last_t - self.p.speed_window_s
+        h = [e for e in tr.hist if e[0] >= lo]
+        m = len(h)
+        if m < 3 or h[-1][0] - h[0][0] < 0.25 * self.p.speed_window_s:
             return float(math.hypot(tr.x[2], tr.x[3]))
-        a = np.array(h)
-        tt = a[:, 0] - a[:, 0].mean()
-        den = float((tt * tt).sum())
+        # plain Python: a window holds ~20 detections, too few for numpy to pay off
+        mt = sum(e[0] for e in h) / m
+        mx = sum(e[1] for e in h) / m
+        my = sum(e[2] for e in h) / m
+        den = sx = sy = 0.0
+        for tt, x, y in h:
+            d = tt - mt
+            den += d * d
+            sx += d * (x - mx)
+            sy += d * (y - my)
         if den <= 0:
             return 0.0
-        vx = float((tt * (a[:, 1] - a[:, 1].mean())).sum() / den)
-        vy = float((tt * (a[:, 2] - a[:, 2].mean())).sum() / den)
-        return math.hypot(vx, vy)
+        return math.hypot(sx / den, sy / den)
 
     def _motion_state(self, tr: _Track, t: float, first: bool) -> None:
         p = self.p
@@ -333,7 +348,7 @@ class Tracker:
         return out, ended
 
     def _hit(self, tr: _Track, d: Person, t: float) -> None:
-        self._update(tr, np.array([d.x, d.y]))
+        self._update(tr, float(d.x), float(d.y))
         tr.hits += 1
         tr.last_t = t
         tr.last_xy = (d.x, d.y)
