@@ -85,3 +85,21 @@ def test_free_space_tells_occluded_from_gone():
     fs = FreeSpace.from_scan(r, angles_min, inc, (0.0, 0.0, 0.0))
     pts = np.array([[4.0, 0.0], [4.0, 2.0], [9.0, 0.0]])
     assert visible([fs], pts).tolist() == [False, True, False]  # behind the person; in view; behind the wall
+
+
+def test_live_frames_do_not_wait_and_take_the_slow_sensors_latest_scan():
+    f = Fuser("ref", ["ref", "other"], FusionParams(window_ms=60))  # default: no live wait
+    for k in range(4):  # other at 10 Hz: its period is learnt from its stamps
+        f.add(sp("other", 100 * k, k, ((5.0, 5.0),)), wall=0.1 * k)
+    f.add(sp("ref", 390, 0), wall=0.39)
+    out = f.poll(wall=0.39)  # at once, although other has nothing past 390 ms yet
+    assert len(out) == 1 and out[0].scan_seqs == {"ref": 0, "other": 3}  # 90 ms old: inside 1.5 periods
+    # with a moving person the old scan's points are moved by the track's velocity over 90 ms
+    f.add(sp("ref", 430, 1), wall=0.43)
+    fr = f.poll(wall=0.43, motion=(np.array([[5.13, 5.0]]), np.array([[1.0, 0.0]])))[0]
+    assert np.allclose(fr.points[fr.sensor_of == 1], [[5.13, 5.0]])
+    # --fast keeps the strict order: the same frame waits for other's data past it
+    g = Fuser("ref", ["ref", "other"], FusionParams(window_ms=60))
+    g.add(sp("other", 300, 0))
+    g.add(sp("ref", 390, 0))
+    assert g.poll() == []

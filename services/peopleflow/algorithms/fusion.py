@@ -14,9 +14,15 @@ when the caller gives track motion.
 
 Order by time with watermarks: sensors are separate processes that race each other in
 a --fast replay, so a frame at reference time t is emitted only once every live sensor
-has delivered data past t (its watermark) or ended. In a live run a frame waits at most
-`max_wait_ms` (wall time, given by the caller) and a sensor silent for `dead_after_ms`
-is not waited for at all: a dead sensor degrades coverage, never the pipeline.
+has delivered data past t (its watermark) or ended.
+
+Live (the caller gives wall time), a frame does not wait for slower sensors by default
+(`max_wait_ms = 0`): it goes out as soon as the reference scan is in, with each other
+sensor's latest scan, moved by the tracked people's velocity over its age. For that a
+sensor's window is at least `live_window_periods` of its measured scan period (a 10 Hz
+Hokuyo next to a 25 Hz SICK is up to 100 ms old). With `max_wait_ms > 0` a frame waits
+at most that long (wall time) for the others; a sensor silent for `dead_after_ms` is
+never waited for: a dead sensor degrades coverage, never the pipeline.
 """
 
 from __future__ import annotations
@@ -32,7 +38,8 @@ import numpy as np
 @dataclass(frozen=True)
 class FusionParams:
     window_ms: float = 60.0  # a sensor's scan joins a frame if this close in time
-    max_wait_ms: float = 100.0  # live: a frame waits at most this (wall time) for other sensors
+    max_wait_ms: float = 0.0  # live: a frame waits at most this (wall time) for other sensors (0: never)
+    live_window_periods: float = 1.5  # live: a sensor's window covers this many of its scan periods
     dead_after_ms: float = 1000.0  # live: a sensor silent this long is not waited for
     keep_ms: float = 2000.0  # history of scans kept per sensor (reference time)
     compensate: bool = True  # move points of tracked people by their motion over the scan's age
@@ -199,6 +206,14 @@ class Fuser:
         self.frames = 0
         self.dropped_late = 0  # scans that arrived after the frames they belonged to were out
         self.emitted_t = -(1 << 62)
+        self.period_ns: dict[str, float] = {}  # per sensor: smoothed interval between its scans
+
+    def window_ns(self, sensor: str, live: bool) -> float:
+        """How far in time a sensor's scan may be from a frame to join it."""
+        win = self.p.window_ms * 1e6
+        if live:
+            win = max(win, self.p.live_window_periods * self.period_ns.get(sensor, 0.0))
+        return win
 
     def add(self, sp: SensorPoints, wall: float | None = None) -> None:
         """A sensor's scan (after detection and transformation)."""
@@ -216,6 +231,11 @@ class Fuser:
             q.clear()
             q.extend(items)
         else:
+            if q:
+                dt = sp.t_ns - q[-1].t_ns
+                if 0 < dt < 1_000_000_000:  # a gap of a second is an outage, not the period
+                    old = self.period_ns.get(sp.sensor)
+                    self.period_ns[sp.sensor] = dt if old is None else old + 0.1 * (dt - old)
             q.append(sp)
         self.watermark[sp.sensor] = max(self.watermark[sp.sensor], sp.t_ns)
         self.last_wall[sp.sensor] = wall
@@ -237,6 +257,8 @@ class Fuser:
             return False
         if wall is None:  # --fast / offline: strict order, wait for the data or the end
             return True
+        if self.p.max_wait_ms <= 0:  # live, no waiting: the latest scans, motion-compensated
+            return False
         if arrived is not None and (wall - arrived) * 1e3 >= self.p.max_wait_ms:
             return False
         seen = self.last_wall[s]
@@ -252,27 +274,34 @@ class Fuser:
             if not flush and any(self._waits_for(s, pf.t_ns, pf.wall, wall) for s in self.sensors):
                 break
             self.pending.popleft()
-            out.append(self._make(pf, motion))
+            out.append(self._make(pf, motion, live=wall is not None))
         self._prune()
         return out
 
-    def _make(self, pf: _Pending, motion: tuple[np.ndarray, np.ndarray] | None) -> FusedFrame:
-        win = self.p.window_ms * 1e6
+    def _make(self, pf: _Pending, motion: tuple[np.ndarray, np.ndarray] | None, live: bool = False) -> FusedFrame:
         pts, scs, sof = [], [], []
         used: dict[str, int] = {}
         acks: dict[str, int] = {}
         free: list[FreeSpace] = []
         for k, s in enumerate(self.sensors):
             q = self.scans[s]
+            win = self.window_ns(s, live)
             best = None
-            for sp in q:
-                if sp.t_ns <= pf.t_ns:
-                    acks[s] = max(acks.get(s, -1), sp.seq)
+            ref_hit = None
+            # newest first, stopping once past the window and the ack: the queue holds keep_ms
+            # of history (~50 scans) and a scan's seq grows with its time
+            for sp in reversed(q):
+                if sp.t_ns <= pf.t_ns and s not in acks:
+                    acks[s] = sp.seq
                 d = abs(sp.t_ns - pf.t_ns)
-                if d <= win and (best is None or d < abs(best.t_ns - pf.t_ns)):
+                if d <= win and (best is None or d <= abs(best.t_ns - pf.t_ns)):  # ties: the older
                     best = sp
-            if s == self.reference:
-                best = next((sp for sp in q if sp.t_ns == pf.t_ns and sp.seq == pf.seq), best)
+                if s == self.reference and sp.t_ns == pf.t_ns and sp.seq == pf.seq:
+                    ref_hit = sp
+                if sp.t_ns < pf.t_ns - win and s in acks:
+                    break
+            if ref_hit is not None:
+                best = ref_hit
             if best is None:
                 continue
             used[s] = best.seq
