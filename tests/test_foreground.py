@@ -84,3 +84,26 @@ def test_make_detector_picks_by_name():
         assert "boosted" in str(e)
     else:
         raise AssertionError("unknown detector accepted")
+
+
+def test_unknown_beams_of_a_saved_model_learn_a_steady_return():
+    from peopleflow.algorithms.background import BackgroundModel
+    from peopleflow.algorithms.detectors import BackgroundParams
+
+    mean = wall()
+    mean[40:50] = np.nan  # saved model: "no return" beams (a grazing wall with many dropouts)
+    model = BackgroundModel(mean, np.full(N, 0.02, dtype=np.float32), np.zeros(N, dtype=np.int32), ANGLES[0],
+                            float(ANGLES[1] - ANGLES[0]))
+    det = BackgroundDetector(model, bg=BackgroundParams(fill_scans=40, fill_fraction=0.4))
+    grazing = wall().copy()
+    grazing[40:50] = 1.8
+    dropout = grazing.copy()
+    dropout[40:50] = np.nan
+    first = det.detect(grazing, ANGLES)
+    assert set(first.beams.tolist()) == set(range(40, 50))  # foreground until learnt
+    for k in range(40):
+        det.detect(grazing if k % 2 else dropout, ANGLES)
+    assert len(det.detect(grazing, ANGLES)) == 0  # now background
+    person = grazing.copy()
+    person[100:108] = 2.0
+    assert set(det.detect(person, ANGLES).beams.tolist()) == set(range(100, 108))

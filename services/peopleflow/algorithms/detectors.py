@@ -53,6 +53,13 @@ class BackgroundParams:
     learn_scans: int = 100  # without a saved model: scans learnt before detecting
     update: bool = False  # slow gated on-line update of the model (background.update)
     update_rate: float = 0.002
+    # A saved model's UNKNOWN beams (mostly no return) that do return one steady range
+    # (a wall at grazing incidence with many dropouts) would make a permanent false person:
+    # from the first fill_scans scans, such a beam takes that range when it holds at
+    # least fill_fraction of them.
+    fill_unknown: bool = True
+    fill_scans: int = 250
+    fill_fraction: float = 0.4
 
 
 class BackgroundDetector:
@@ -77,6 +84,21 @@ class BackgroundDetector:
         self.bg = bg or BackgroundParams()
         self.range_max = range_max
         self._learning: list[np.ndarray] = []
+        unknown = model is not None and bool(np.isnan(np.asarray(model.mean)).any())
+        self._filling: list[np.ndarray] | None = [] if (self.bg.fill_unknown and unknown) else None
+
+    def _fill_unknown(self, angles: np.ndarray) -> None:
+        from .background import fit
+
+        inc = float(angles[1] - angles[0]) if len(angles) > 1 else 0.0
+        stack = np.stack(self._filling)
+        self._filling = None
+        new = fit(stack, float(angles[0]), inc, range_max=self.range_max, unknown_fraction=1.0,
+                  min_fraction=self.bg.fill_fraction)
+        take = np.isnan(self.model.mean) & np.isfinite(new.mean)
+        if take.any():
+            self.model.mean[take] = new.mean[take]
+            self.model.std[take] = new.std[take]
 
     @property
     def ready(self) -> bool:
@@ -98,6 +120,10 @@ class BackgroundDetector:
             if len(self._learning) >= self.bg.learn_scans:
                 self._fit(np.asarray(angles))
             return Detection.empty(ready=False)
+        if self._filling is not None:
+            self._filling.append(r.copy())
+            if len(self._filling) >= self.bg.fill_scans:
+                self._fill_unknown(np.asarray(angles))
         pts, beams, labels = fg.foreground(r, angles, self.model.mean, self.model.std, self.params)
         if self.bg.update:
             from .background import update
