@@ -6,9 +6,11 @@ the process tree, and live latency from a scan's arrival to its tracks message.
 
 1. Simulates the hall (two sensors) for --minutes, calibrates it, and runs the whole
    graph with --fast: prints wall time, the factor over real time and peak RSS.
+   Also the CPU seconds each process used (from /proc, sampled), per reference frame.
 2. Runs the graph on a shorter simulation at recorded speed (as a live site would
    deliver scans) and, on the bus, times each reference scan's arrival against the
-   arrival of the tracks message of its frame: prints p50 / p99 / max latency.
+   arrival of the tracks message of its frame: prints p50 / p99 / max latency, for the
+   steady state (after the first --startup-seconds of frames) and the start-up apart.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -43,10 +46,60 @@ def simulate(folder: Path, seconds: float, seed: int) -> Path:
     return site
 
 
+def cpu_of_tree(root_pid: int, cpu: dict[str, float], names: dict[int, str]) -> None:
+    """Latest utime + stime (s) of every process under root_pid, by service name."""
+    tick = os.sysconf("SC_CLK_TCK")
+    children: dict[int, list[int]] = {}
+    stats: dict[int, list[str]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            f = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            children.setdefault(int(f[1]), []).append(int(entry.name))
+            stats[int(entry.name)] = f
+        except (OSError, ValueError, IndexError):
+            continue
+    stack = [root_pid]
+    while stack:
+        pid = stack.pop()
+        stack.extend(children.get(pid, []))
+        if pid not in stats:
+            continue
+        if pid not in names:
+            try:
+                argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+                names[pid] = argv[argv.index(b"service") + 1].decode() if b"service" in argv else "run"
+            except (OSError, ValueError, IndexError):
+                continue
+        f = stats[pid]
+        cpu[f"{names[pid]}:{pid}"] = (int(f[11]) + int(f[12])) / tick  # utime, stime (fields 14, 15)
+
+
 def fast_run(site: Path, out: Path, seconds: float) -> None:
     env = dict(os.environ, PEOPLEFLOW_BUS=free_loopback_endpoint())
     argv = [sys.executable, "-m", "peopleflow.cli", "run", str(site), "--out", str(out), "--fast"]
+    cpu: dict[str, float] = {}
+    names: dict[int, str] = {}
+    done = threading.Event()
+
+    def sample_cpu() -> None:
+        # the /proc walk finds the run command's process tree via our own children
+        while not done.is_set():
+            for entry in Path("/proc").iterdir():
+                if entry.name.isdigit():
+                    try:
+                        if int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1]) == os.getpid():
+                            cpu_of_tree(int(entry.name), cpu, names)
+                    except (OSError, ValueError, IndexError):
+                        pass
+            time.sleep(0.2)
+
+    th = threading.Thread(target=sample_cpu, daemon=True)
+    th.start()
     run = run_sampled(argv, env)
+    done.set()
+    th.join()
     proc, err, wall, peak, per_process = run.proc, run.err, run.wall, run.peak_kb, run.per_process
     if proc.returncode != 0:
         print(err[-4000:], file=sys.stderr)
@@ -54,13 +107,22 @@ def fast_run(site: Path, out: Path, seconds: float) -> None:
     print(f"run --fast: {seconds / 60:g} min of two-sensor data in {wall:.1f} s = {seconds / wall:.0f}x real time "
           f"(start-up and drain included); peak RSS of the process tree {peak / 1024:.0f} MiB")
     print("peak RSS per process: " + ", ".join(f"{k} {v / 1024:.0f} MiB" for k, v in sorted(per_process.items())))
+    per_service: dict[str, float] = {}
+    for k, v in cpu.items():
+        per_service[k.split(":")[0]] = per_service.get(k.split(":")[0], 0.0) + v
+    frames = seconds * 25.0  # reference frames (the hall's SICK at 25 Hz)
+    total = sum(per_service.values())
+    print(f"CPU (sampled every 0.2 s, the last 0.2 s of each process may be missed): {total:.1f} s in all = "
+          f"{total / frames * 1e3:.2f} ms per reference frame; " + ", ".join(
+              f"{k} {v:.1f} s ({v / frames * 1e3:.2f} ms/frame)" for k, v in sorted(per_service.items())))
 
 
-async def measure_latency(site_path: Path, out: Path, endpoint: str) -> list[float]:
+async def measure_latency(site_path: Path, out: Path, endpoint: str) -> list[tuple[int, float]]:
+    """(reference scan seq, latency ms) of every frame whose scan and tracks were both seen."""
     site = load_site(site_path)
     ref = site.reference.id
     arrivals: dict[int, int] = {}
-    latencies: list[float] = []
+    latencies: list[tuple[int, float]] = []
     env = dict(os.environ, PEOPLEFLOW_BUS=endpoint)
     os.environ["PEOPLEFLOW_BUS"] = endpoint
     proc = subprocess.Popen([sys.executable, "-m", "peopleflow.cli", "run", str(site_path), "--out", str(out)],
@@ -80,7 +142,7 @@ async def measure_latency(site_path: Path, out: Path, endpoint: str) -> list[flo
                     now = time.perf_counter_ns()
                     seq = messages.decode(payload, check=False).get("scan_seqs", {}).get(ref)
                     if seq in arrivals:
-                        latencies.append((now - arrivals.pop(seq)) / 1e6)
+                        latencies.append((seq, (now - arrivals.pop(seq)) / 1e6))
 
             readers = [asyncio.ensure_future(read_scans()), asyncio.ensure_future(read_tracks())]
             while proc.poll() is None:
@@ -99,6 +161,8 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=30.0, help="simulated minutes for the --fast run (default 30)")
     ap.add_argument("--latency-seconds", type=float, default=60.0, help="simulated seconds for the live latency run")
     ap.add_argument("--seed", type=int, default=5)
+    ap.add_argument("--startup-seconds", type=float, default=3.0,
+                    help="frames of the first seconds of the live run are start-up, reported apart")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
@@ -111,9 +175,19 @@ def main() -> int:
             if not lat:
                 print("latency: no frames measured")
                 return 1
-            a = np.array(lat)
-            print(f"live latency, reference scan arrival -> its tracks message, {a.size} frames: "
-                  f"p50 {np.percentile(a, 50):.1f} ms, p99 {np.percentile(a, 99):.1f} ms, max {a.max():.1f} ms")
+            seqs = np.array([s for s, _ in lat])
+            a = np.array([v for _, v in lat])
+            first = seqs.min()
+            start = seqs < first + args.startup_seconds * 25.0  # the SICK reference at 25 Hz
+
+            def line(what: str, v: np.ndarray) -> None:
+                if v.size:
+                    print(f"live latency, {what}, reference scan arrival -> its tracks message, {v.size} frames: "
+                          f"p50 {np.percentile(v, 50):.1f} ms, p99 {np.percentile(v, 99):.1f} ms, max {v.max():.1f} ms")
+
+            line(f"steady state (after the first {args.startup_seconds:g} s)", a[~start])
+            line(f"start-up (first {args.startup_seconds:g} s)", a[start])
+            line("all frames", a)
     return 0
 
 
