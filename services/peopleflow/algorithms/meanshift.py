@@ -121,7 +121,9 @@ def _mean_shift_dense(p: np.ndarray, bandwidth: float, w: np.ndarray, max_iter: 
         else:
             new = sums[:, 1] / sw
         done = np.abs(new - s).max() < tol
-        s = new
+        # seeds with the same points inside land on the very same mean and move together from
+        # then on: one of them is enough (a leg's seeds collapse within 1-2 iterations)
+        s = np.unique(new)
         if done:
             break
     counts = (np.abs(s[:, None] - zrow) <= bandwidth).sum(axis=1)
