@@ -184,7 +184,12 @@ class Tracker:
     def _speed(self, tr: _Track) -> float:
         """Least-squares speed of the detections over the last window (robust to gait sway)."""
         lo = tr.last_t - self.p.speed_window_s
-        h = [e for e in tr.hist if e[0] >= lo]
+        h = []
+        for e in reversed(tr.hist):  # time order: only the newest ~20 of the 64 are in the window
+            if e[0] < lo:
+                break
+            h.append(e)
+        h.reverse()
         m = len(h)
         if m < 3 or h[-1][0] - h[0][0] < 0.25 * self.p.speed_window_s:
             return float(math.hypot(tr.x[2], tr.x[3]))

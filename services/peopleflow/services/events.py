@@ -45,9 +45,18 @@ async def main(ctx: ServiceContext) -> int:
     pubs = {k: ctx.bus.publisher(ctx.keys.events(k), reliable=True, check=False) for k in ("enter", "exit", "walk", "stop")}
     gate = ctx.gate(graph.EVENTS)
     ctx.announce()
-    missing = await ctx.bus.wait_for_services(graph.consumers(ctx.site, graph.EVENTS, ctx.options.graph), 60.0)
-    if missing:
-        ctx.report(f"events: consumers not up after 60 s: {', '.join(sorted(missing))}; publishing anyway")
+    # --fast: nothing may be published before the consumers listen (the flow gate counts on
+    # their acks). Live, frames are processed from the first one: blocking here held the first
+    # ~0.5 s of frames back (a start-up latency spike) while the consumers' liveliness was polled.
+    consumers_up = ctx.bus.wait_for_services(graph.consumers(ctx.site, graph.EVENTS, ctx.options.graph), 60.0)
+    if ctx.options.fast:
+        missing = await consumers_up
+        if missing:
+            ctx.report(f"events: consumers not up after 60 s: {', '.join(sorted(missing))}; publishing anyway")
+    else:
+        waiter = asyncio.ensure_future(consumers_up)
+        waiter.add_done_callback(lambda f: f.cancelled() or not f.result() or ctx.report(
+            f"events: consumers not up after 60 s: {', '.join(sorted(f.result()))}"))
     seq = 0
     last_in = -1
     end_at: int | None = None

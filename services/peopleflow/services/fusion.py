@@ -127,9 +127,18 @@ async def main(ctx: ServiceContext) -> int:
 
     pumps = [asyncio.ensure_future(pump(w, s, sub)) for w, s, sub in subs]
     ctx.announce()
-    missing = await ctx.bus.wait_for_services(graph.consumers(site, graph.DETECTIONS, ctx.options.graph), 60.0)
-    if missing:
-        ctx.report(f"fusion: consumers not up after 60 s: {', '.join(sorted(missing))}; publishing anyway")
+    # --fast: nothing may be published before the consumers listen (the flow gate counts on
+    # their acks). Live, frames are processed from the first one: blocking here held the first
+    # ~0.5 s of frames back (a start-up latency spike) while the consumers' liveliness was polled.
+    consumers_up = ctx.bus.wait_for_services(graph.consumers(site, graph.DETECTIONS, ctx.options.graph), 60.0)
+    if ctx.options.fast:
+        missing = await consumers_up
+        if missing:
+            ctx.report(f"fusion: consumers not up after 60 s: {', '.join(sorted(missing))}; publishing anyway")
+    else:
+        waiter = asyncio.ensure_future(consumers_up)
+        waiter.add_done_callback(lambda f: f.cancelled() or not f.result() or ctx.report(
+            f"fusion: consumers not up after 60 s: {', '.join(sorted(f.result()))}"))
 
     seq = 0
     fg_seq = {s.id: 0 for s in site.sensors}

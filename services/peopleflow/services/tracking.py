@@ -78,9 +78,18 @@ async def main(ctx: ServiceContext) -> int:
     pub = ctx.bus.publisher(ctx.keys.tracks, reliable=True, check=False)
     gate = ctx.gate(graph.TRACKS)
     ctx.announce()
-    missing = await ctx.bus.wait_for_services(graph.consumers(ctx.site, graph.TRACKS, ctx.options.graph), 60.0)
-    if missing:
-        ctx.report(f"tracking: consumers not up after 60 s: {', '.join(sorted(missing))}; publishing anyway")
+    # --fast: nothing may be published before the consumers listen (the flow gate counts on
+    # their acks). Live, frames are processed from the first one: blocking here held the first
+    # ~0.5 s of frames back (a start-up latency spike) while the consumers' liveliness was polled.
+    consumers_up = ctx.bus.wait_for_services(graph.consumers(ctx.site, graph.TRACKS, ctx.options.graph), 60.0)
+    if ctx.options.fast:
+        missing = await consumers_up
+        if missing:
+            ctx.report(f"tracking: consumers not up after 60 s: {', '.join(sorted(missing))}; publishing anyway")
+    else:
+        waiter = asyncio.ensure_future(consumers_up)
+        waiter.add_done_callback(lambda f: f.cancelled() or not f.result() or ctx.report(
+            f"tracking: consumers not up after 60 s: {', '.join(sorted(f.result()))}"))
     seq = 0
     last_in = -1
     end_at: int | None = None
