@@ -84,3 +84,21 @@ def test_eval_command(tmp_path: Path, capsys):
     assert "MOTA 1.0000" in out and "enter/exit F1 1.0000" in out and "walk/stop F1 0.0000" in out
     assert f"{tmp_path / 'tracks.csv'}:12: x_m: not a number" in err  # bad line named, the rest scored
     assert cli(["eval", "--tracks", str(tmp_path / "nope.csv"), "--truth", str(tmp_path / "truth.csv")]) == 2
+
+
+def test_people_no_sensor_saw_are_dont_care(tmp_path):
+    """With simulator truth (a beams column) a person out of every sensor's view does not count."""
+    truth = tmp_path / "truth.csv"
+    rows = ["t_ms,track_id,x_m,y_m,vx_mps,vy_mps,heading_rad,state,beams"]
+    for i in range(40):  # person 1 seen all along; person 2 only in the hallway, never hit
+        rows.append(f"{i * 100},1,{i * 0.1:.2f},0,1,0,0,walk,12")
+        rows.append(f"{i * 100},2,{i * 0.1:.2f},9,1,0,0,walk,0")
+    truth.write_text("\n".join(rows) + "\n")
+    hyp = tmp_path / "tracks.csv"
+    hyp.write_text("t_ms,track_id,x_m,y_m,vx_mps,vy_mps,heading_rad,state\n"
+                   + "".join(f"{i * 100},7,{i * 0.1:.2f},0.05,1,0,0,walk\n" for i in range(40)))
+    t = ev.read_tracks(truth)
+    h = ev.read_tracks(hyp)
+    assert ev.clear_mot(t, h).mota == pytest.approx(0.5)
+    assert ev.mark_visible(t) == 40
+    assert ev.clear_mot(t, h).mota == pytest.approx(1.0)

@@ -37,6 +37,7 @@ class Obj:
     state: str = ""
     score: float = 1.0
     care: bool = True  # truth only: False = "don't care" (e.g. out of every sensor's view)
+    beams: int | None = None  # truth only: returns the sensors got on this person (simulator truth)
 
 
 Frames = dict[float, list[Obj]]
@@ -145,8 +146,35 @@ def read_tracks(path: str | Path, report=None) -> Frames:
         if any(v is None for v in vals):
             continue
         t, tid, x, y = vals
-        frames[t].append(Obj(int(tid), x, y, d.get("state", "").strip()))
+        beams = d.get("beams", "").strip()
+        frames[t].append(Obj(int(tid), x, y, d.get("state", "").strip(),
+                             beams=int(float(beams)) if beams.lstrip("-").replace(".", "", 1).isdigit() else None))
     return dict(frames)
+
+
+def mark_visible(truth: Frames, window_ms: float = 500.0, min_beams: int = 3) -> int:
+    """Make truth people whom no sensor saw don't-care (MOTA over visible people).
+
+    A truth row counts while the person got `min_beams` returns or more in some frame
+    within `window_ms` of it (people in hallways out of view, or hidden for long, do not
+    count; a short occlusion still does, so coasting is scored). Needs truth with a
+    `beams` column (the simulator's); returns how many rows became don't-care.
+    """
+    seen: dict[int, list[float]] = defaultdict(list)
+    for t, objs in truth.items():
+        for o in objs:
+            if o.beams is not None and o.beams >= min_beams:
+                seen[o.id].append(t)
+    times = {k: np.sort(np.array(v)) for k, v in seen.items()}
+    dropped = 0
+    for t, objs in truth.items():
+        for o in objs:
+            ts = times.get(o.id)
+            i = int(np.searchsorted(ts, t)) if ts is not None else 0
+            near = [abs(ts[j] - t) for j in (i - 1, i) if ts is not None and 0 <= j < len(ts)]
+            o.care = bool(near) and min(near) <= window_ms
+            dropped += not o.care
+    return dropped
 
 
 def read_detections(path: str | Path, report=None) -> Frames:

@@ -48,6 +48,12 @@ def main(args: argparse.Namespace) -> int:
               f"false positives {mot.false_positives}  misses {mot.misses}  fragments {mot.fragments}  "
               f"mostly tracked {mot.mostly_tracked}/{mot.truth_ids}")
         print(f"  walk/stop state accuracy {mot.state_accuracy:.4f} over {mot.state_total} matches")
+        if any(o.beams is not None for objs in truth.values() for o in objs):
+            hidden = ev.mark_visible(truth)
+            vis = ev.clear_mot(truth, hyp, args.threshold, args.time_tol_ms)
+            print(f"visible truth only ({hidden} rows of people no sensor saw within 0.5 s are don't-care):")
+            print(f"  MOTA {vis.mota:.4f}  MOTP {vis.motp:.4f} m  ID switches {vis.id_switches}  "
+                  f"false positives {vis.false_positives}  misses {vis.misses}")
         if args.detections is not None:
             det = ev.detection_ap(truth, ev.read_detections(args.detections), args.threshold, args.time_tol_ms)
             print(f"detections: precision {det.precision:.4f}  recall {det.recall:.4f}  AP {det.ap:.4f}  "
