@@ -85,5 +85,9 @@ def foreground(
     # renumber the kept blobs 0..K-1
     kept_labels = labels[keep]
     if len(kept_labels):
-        _, kept_labels = np.unique(kept_labels, return_inverse=True)
+        # labels come from a cumsum, so they are sorted: renumber by counting changes (np.unique sorts)
+        step = np.empty(len(kept_labels), dtype=np.int64)
+        step[0] = 0
+        np.not_equal(kept_labels[1:], kept_labels[:-1], out=step[1:])
+        kept_labels = np.cumsum(step)
     return xy[keep], beams[keep].astype(np.int32), kept_labels.astype(np.int32)
