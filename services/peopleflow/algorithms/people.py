@@ -163,19 +163,23 @@ def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarr
     free = np.ones(len(legs), dtype=bool)
     if priors is not None and len(priors):
         pr = np.asarray(priors, dtype=np.float64).reshape(-1, 2)
-        d1 = np.hypot(*(xy[:, None, :] - pr[None, :, :]).transpose(2, 0, 1))  # (L, K)
+        # plain Python: a frame has ~10 legs and ~10 priors, too few for numpy to pay off
+        xyl, prl = xy.tolist(), pr.tolist()
+        d1 = [[math.hypot(x - px, y - py) for px, py in prl] for x, y in xyl]  # (L, K)
         # a leg may only go to a prior about as near as its nearest one: the middle one of
         # three people abreast must not take a leg of each neighbour as its "pair"
-        ok = d1 <= d1.min(axis=1, keepdims=True) + p.exclusive_margin_m
+        ok = [[d <= lim for d in row] for row, lim in ((row, min(row) + p.exclusive_margin_m) for row in d1)]
         cand: list[tuple[float, int, tuple[int, ...]]] = []
-        for i, k in zip(*np.nonzero(ok & (d1 <= p.prior_gate_m)), strict=True):
-            cand.append((float(d1[i, k]) + p.single_leg_cost_m, int(k), (int(i),)))
-        xyl, prl = xy.tolist(), pr.tolist()
-        near = [np.flatnonzero(ok[:, k] & (d1[:, k] <= p.prior_gate_m + 0.5 * p.max_leg_distance_m)) for k in range(len(pr))]
+        for i, row in enumerate(d1):
+            for k, d in enumerate(row):
+                if ok[i][k] and d <= p.prior_gate_m:
+                    cand.append((d + p.single_leg_cost_m, k, (i,)))
+        reach = p.prior_gate_m + 0.5 * p.max_leg_distance_m
+        near = [[i for i in range(len(d1)) if ok[i][k] and d1[i][k] <= reach] for k in range(len(prl))]
         for k, idx in enumerate(near):
             for a in range(len(idx)):
                 for b in range(a + 1, len(idx)):
-                    i, j = int(idx[a]), int(idx[b])
+                    i, j = idx[a], idx[b]
                     (xi, yi), (xj, yj) = xyl[i], xyl[j]
                     if math.hypot(xi - xj, yi - yj) > p.max_leg_distance_m:
                         continue
