@@ -12,8 +12,10 @@ first scans.
 --fast (flow.md): scans are acknowledged once the frames that needed them are out
 (a frame at t needs every live sensor's data past t: Fuser watermarks); after every
 sensor's end marker the held frames are flushed, `end(detections)` is published and
-the service exits when tracking and the recorder have drained it. Live: a frame waits
-at most [fusion] max_wait_ms for slow sensors; a silent sensor is not waited for.
+the service exits when tracking and the recorder have drained it. Live: a frame goes out
+as soon as its reference scan is processed, with the other sensors' latest scans moved
+by the tracked people's motion (algorithms/fusion.py; [fusion] max_wait_ms > 0 makes it
+wait that long for slower sensors instead); a silent sensor is never waited for.
 """
 
 from __future__ import annotations
