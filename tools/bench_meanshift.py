@@ -5,7 +5,8 @@
 Builds fused frames like a busy hall (N people, two legs each, 4-25 points per leg),
 clusters them with the leg bandwidth, and prints the median time of each, the speed-up,
 and the agreement (adjusted Rand index, cluster counts), against the 40 ms frame
-period of a 25 Hz SICK.
+period of a 25 Hz SICK. 3 and 8 people (~100-250 points: the simulated hall's frames
+hold ~50) take the dense path (meanshift.DENSE_MAX), the busier ones the pair list.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def timed(fn, repeat: int) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--people", type=int, nargs="+", default=[20, 40, 80])
+    ap.add_argument("--people", type=int, nargs="+", default=[3, 8, 20, 40, 80])
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args(argv)
     from sklearn.cluster import MeanShift

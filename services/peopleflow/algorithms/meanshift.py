@@ -99,8 +99,7 @@ def _mean_shift_dense(p: np.ndarray, bandwidth: float, w: np.ndarray, max_iter: 
 
     Points and seeds are complex numbers so one subtraction and one abs give every
     distance, and one complex matrix product gives every seed's weight and weighted sum.
-    All seeds move together until the largest shift is below tol (a converged seed of a
-    flat kernel moves no more: its set of points inside stays the same).
+    A seed stops once its shift is below tol, as in the pair-list version.
     """
     n = len(p)
     if n <= PY_MAX:
@@ -111,6 +110,7 @@ def _mean_shift_dense(p: np.ndarray, bandwidth: float, w: np.ndarray, max_iter: 
     wz[:, 1] = w * z
     s = z.copy()
     zrow = z[None, :]
+    done: list[np.ndarray] = []  # seeds that have converged
     for _ in range(max_iter):
         inside = np.abs(s[:, None] - zrow) <= bandwidth
         sums = inside @ wz
@@ -120,12 +120,20 @@ def _mean_shift_dense(p: np.ndarray, bandwidth: float, w: np.ndarray, max_iter: 
             new = np.where(ok, sums[:, 1] / np.where(ok, sw, 1.0), s)
         else:
             new = sums[:, 1] / sw
-        done = np.abs(new - s).max() < tol
+        moving = np.abs(new - s) >= tol
+        if not moving.all():
+            # converged seeds stop (one seed caught in a flat-kernel 2-cycle must not keep
+            # every other seed iterating to max_iter)
+            done.append(new[~moving])
+            new = new[moving]
+        if not len(new):
+            s = new
+            break
         # seeds with the same points inside land on the very same mean and move together from
         # then on: one of them is enough (a leg's seeds collapse within 1-2 iterations)
         s = np.unique(new)
-        if done:
-            break
+    done.append(s)
+    s = np.concatenate(done)
     counts = (np.abs(s[:, None] - zrow) <= bandwidth).sum(axis=1)
     seeds = np.column_stack([s.real, s.imag])
     centres = _merge_modes_small(seeds, counts.astype(np.float64), bandwidth)
