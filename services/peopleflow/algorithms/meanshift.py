@@ -98,28 +98,29 @@ def _mean_shift_dense(p: np.ndarray, bandwidth: float, w: np.ndarray, max_iter: 
     """The same iteration over a dense (seeds x points) matrix, for small n.
 
     Points and seeds are complex numbers so one subtraction and one abs give every
-    distance, and one complex matrix product gives every seed's weight and weighted sum.
+    distance, and one matrix product gives every seed's weight and weighted sum.
     A seed stops once its shift is below tol, as in the pair-list version.
     """
     n = len(p)
     if n <= PY_MAX:
         return _mean_shift_py(p, bandwidth, w, max_iter, tol)
     z = p[:, 0] + 1j * p[:, 1]
-    wz = np.empty((n, 2), dtype=np.complex128)
-    wz[:, 0] = w
-    wz[:, 1] = w * z
+    # a REAL matrix product: bool or complex operands leave BLAS for a slow generic loop
+    # (23 ms for 233 points once OpenMP/threadpools are loaded, e.g. by scikit-learn)
+    w3 = np.column_stack([w, w * p[:, 0], w * p[:, 1]])
     s = z.copy()
     zrow = z[None, :]
     done: list[np.ndarray] = []  # seeds that have converged
     for _ in range(max_iter):
         inside = np.abs(s[:, None] - zrow) <= bandwidth
-        sums = inside @ wz
+        sums = inside.astype(np.float64) @ w3
         sw = sums[:, 0]
-        if not (sw.real > 0).all():  # a seed with no point left inside stays where it is
-            ok = sw.real > 0
-            new = np.where(ok, sums[:, 1] / np.where(ok, sw, 1.0), s)
+        mean = sums[:, 1] + 1j * sums[:, 2]
+        if not (sw > 0).all():  # a seed with no point left inside stays where it is
+            ok = sw > 0
+            new = np.where(ok, mean / np.where(ok, sw, 1.0), s)
         else:
-            new = sums[:, 1] / sw
+            new = mean / sw
         moving = np.abs(new - s) >= tol
         if not moving.all():
             # converged seeds stop (one seed caught in a flat-kernel 2-cycle must not keep
