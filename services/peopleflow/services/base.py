@@ -24,7 +24,7 @@ from ..bus import Bus, Publisher
 from ..config import Site
 
 STATUS_PERIOD_S = 1.0
-ACK_PERIOD_S = 0.005
+ACK_PERIOD_S = 0.02  # well inside the window: 256 messages are >= 0.17 s even at 1,500 frames/s
 FLOW_WINDOW = 256  # messages a --fast producer may run ahead of its slowest consumer
 
 
@@ -56,8 +56,8 @@ class ServiceContext:
         self._acked: dict[str, int] = {}
         self._ack_dirty = False
         self._ack_task: asyncio.TimerHandle | None = None
-        self._flow_sub = None
-        self._flow_task: asyncio.Future | None = None
+        self._flow_subs: dict[str, Any] = {}
+        self._flow_tasks: list[asyncio.Future] = []
         self.acks: dict[str, dict[str, int]] = {}  # consumer -> stream -> acked seq
         self.acks_changed = asyncio.Event()
 
@@ -113,14 +113,16 @@ class ServiceContext:
 
     def gate(self, stream: str, window: int = FLOW_WINDOW) -> FlowGate:
         """A gate for a stream this service produces (see FlowGate)."""
-        if self._flow_sub is None:
-            self._flow_sub = self.bus.subscribe(self.keys.flow("*"))
-            self._flow_task = asyncio.ensure_future(self._read_acks())
-        return FlowGate(self, stream, graph.consumers(self.site, stream, self.options.graph), window)
+        consumers = graph.consumers(self.site, stream, self.options.graph)
+        for name in consumers:  # only the acks of our own consumers: each is a message to decode
+            if name not in self._flow_subs:
+                sub = self.bus.subscribe(self.keys.flow(name))
+                self._flow_subs[name] = sub
+                self._flow_tasks.append(asyncio.ensure_future(self._read_acks(sub)))
+        return FlowGate(self, stream, consumers, window)
 
-    async def _read_acks(self) -> None:
-        assert self._flow_sub is not None
-        async for _key, msg in self._flow_sub.messages():
+    async def _read_acks(self, sub) -> None:
+        async for _key, msg in sub.messages():
             if msg["kind"] == "flow":
                 self.acks.setdefault(msg["service"], {}).update(msg["acked"])
                 self.acks_changed.set()
@@ -211,8 +213,8 @@ async def _serve(site: Site, name: str, main: ServiceMain, options: ServiceOptio
             raise
         finally:
             hb.cancel()
-            if ctx._flow_task is not None:
-                ctx._flow_task.cancel()
+            for t in ctx._flow_tasks:
+                t.cancel()
             ctx.flush_acks()
         return rc
 
