@@ -236,3 +236,79 @@ async def until_stopped(ctx: ServiceContext, *aws: Awaitable[Any]) -> None:
         for t in [*tasks, stopper]:
             t.cancel()
         await asyncio.gather(*tasks, stopper, return_exceptions=True)
+
+
+async def await_consumers(ctx: ServiceContext, stream: str) -> None:
+    """Before a stage publishes `stream`: with --fast nothing may go out before its consumers
+    listen (the flow gate counts on their acks); live, frames flow from the first one and a
+    missing consumer is only reported (waiting held the first ~0.5 s of frames back)."""
+    names = graph.consumers(ctx.site, stream, ctx.options.graph)
+    up = ctx.bus.wait_for_services(names, 60.0)
+    if ctx.options.fast:
+        missing = await up
+        if missing:
+            ctx.report(f"{ctx.name}: consumers not up after 60 s: {', '.join(sorted(missing))}; publishing anyway")
+        return
+    waiter = asyncio.ensure_future(up)
+    waiter.add_done_callback(lambda f: f.cancelled() or not f.result() or ctx.report(
+        f"{ctx.name}: consumers not up after 60 s: {', '.join(sorted(f.result()))}"))
+
+
+class OneInputStage:
+    """The loop of a stage with one input stream (tracking, events).
+
+    Subscribes at once (create it before `ctx.announce()`, so nothing sent after the
+    announcement is missed). `run(handle)` decodes each message and gives it to `handle`,
+    which publishes what it makes; then the message is acknowledged. A message that does
+    not decode or whose fields are wrong is counted as bad and reported, never fatal.
+    `run` returns True once `upstream`'s end marker for `input_stream` has come and
+    everything before it is handled (the caller then flushes, publishes its own end and
+    drains), False when the service was asked to stop.
+    """
+
+    def __init__(self, ctx: ServiceContext, input_key: str, input_stream: str, upstream: str):
+        self.ctx, self.input_stream = ctx, input_stream
+        self.sub = ctx.bus.subscribe(input_key)
+        self.end_sub = ctx.bus.subscribe(ctx.keys.end(upstream))
+
+    async def run(self, handle: Callable[[dict[str, Any]], Awaitable[None]]) -> bool:
+        ctx = self.ctx
+        last_in = -1
+        end_at: int | None = None
+        done = asyncio.Event()
+
+        async def read_end() -> None:
+            nonlocal end_at
+            async for _key, msg in self.end_sub.messages():
+                if msg.get("stream") == self.input_stream:
+                    end_at = int(msg["last_seq"])
+                    if last_in >= end_at:
+                        done.set()
+
+        async def read_input() -> None:
+            nonlocal last_in
+            async for batch in self.sub.batches():
+                for key, payload in batch:
+                    try:
+                        msg = messages.decode(payload, check=False)
+                        await handle(msg)
+                    except (messages.MessageError, KeyError, TypeError, ValueError) as e:
+                        ctx.count("bad")
+                        ctx.report(f"{ctx.name}: bad message on {key}: {e}")
+                        continue
+                    last_in = int(msg["seq"])
+                    ctx.consumed(self.input_stream, last_in)
+                    if end_at is not None and last_in >= end_at:
+                        done.set()
+
+        reader, ender = asyncio.ensure_future(read_input()), asyncio.ensure_future(read_end())
+        stopper, finisher = asyncio.ensure_future(ctx.stopping.wait()), asyncio.ensure_future(done.wait())
+        try:
+            await asyncio.wait([reader, stopper, finisher], return_when=asyncio.FIRST_COMPLETED)
+            if reader.done() and not reader.cancelled() and reader.exception() is not None:
+                raise reader.exception()
+        finally:
+            for t in (reader, ender, stopper, finisher):
+                t.cancel()
+        ctx.flush_acks()
+        return done.is_set()

@@ -14,7 +14,6 @@ publishes end(tracks), waits until events and the recorder have drained it, and 
 
 from __future__ import annotations
 
-import asyncio
 from typing import Any
 
 import numpy as np
@@ -24,7 +23,7 @@ from ..algorithms.fusion import FreeSpace, inverse_pose, visible
 from ..algorithms.people import Person
 from ..algorithms.pipeline import Params
 from ..algorithms.tracker import Tracker, TrackOut
-from .base import ServiceContext
+from .base import OneInputStage, ServiceContext, await_consumers
 
 
 def people_of(msg: dict[str, Any]) -> list[Person]:
@@ -73,76 +72,29 @@ def step(tracker: Tracker, msg: dict[str, Any]) -> tuple[list[TrackOut], list[Tr
 async def main(ctx: ServiceContext) -> int:
     params = Params.from_site(ctx.site)
     tracker = Tracker(params.tracking, params.clustering)
-    det_sub = ctx.bus.subscribe(ctx.keys.detections)
-    end_sub = ctx.bus.subscribe(ctx.keys.end("fusion"))
     pub = ctx.bus.publisher(ctx.keys.tracks, reliable=True, check=False)
     gate = ctx.gate(graph.TRACKS)
-    ctx.announce()
-    # --fast: nothing may be published before the consumers listen (the flow gate counts on
-    # their acks). Live, frames are processed from the first one: blocking here held the first
-    # ~0.5 s of frames back (a start-up latency spike) while the consumers' liveliness was polled.
-    consumers_up = ctx.bus.wait_for_services(graph.consumers(ctx.site, graph.TRACKS, ctx.options.graph), 60.0)
-    if ctx.options.fast:
-        missing = await consumers_up
-        if missing:
-            ctx.report(f"tracking: consumers not up after 60 s: {', '.join(sorted(missing))}; publishing anyway")
-    else:
-        waiter = asyncio.ensure_future(consumers_up)
-        waiter.add_done_callback(lambda f: f.cancelled() or not f.result() or ctx.report(
-            f"tracking: consumers not up after 60 s: {', '.join(sorted(f.result()))}"))
     seq = 0
-    last_in = -1
-    end_at: int | None = None
-    done = asyncio.Event()
     ctx.counters.update(frames=0, tracks=0, bad=0)
 
-    async def read_end() -> None:
-        nonlocal end_at
-        async for _key, msg in end_sub.messages():
-            if msg.get("stream") == graph.DETECTIONS:
-                end_at = int(msg["last_seq"])
-                if last_in >= end_at:
-                    done.set()
+    async def handle(msg: dict[str, Any]) -> None:
+        nonlocal seq
+        out, ended = step(tracker, msg)
+        ref_pose = msg.get("ref_pose")
+        tm = messages.make(
+            "tracks", "tracking", seq, int(msg["stamp_ns"]), frame=int(msg.get("frame", seq)),
+            scan_seqs=msg.get("scan_seqs", {}), tracks=[track_dict(t, ref_pose) for t in out],
+            ended=[int(t.id) for t in ended],
+        )
+        await gate.room(seq)
+        pub.put_bytes(messages.encode(tm, check=False))
+        seq += 1
+        ctx.counters.update(frames=seq, tracks=len(out))
 
-    async def read_detections() -> None:
-        nonlocal seq, last_in
-        async for batch in det_sub.batches():
-            for key, payload in batch:
-                try:
-                    msg = messages.decode(payload, check=False)
-                    out, ended = step(tracker, msg)
-                except (messages.MessageError, KeyError, TypeError, ValueError) as e:
-                    ctx.count("bad")
-                    ctx.report(f"tracking: bad detections message on {key}: {e}")
-                    continue
-                ref_pose = msg.get("ref_pose")
-                tm = messages.make(
-                    "tracks", "tracking", seq, int(msg["stamp_ns"]), frame=int(msg.get("frame", seq)),
-                    scan_seqs=msg.get("scan_seqs", {}), tracks=[track_dict(t, ref_pose) for t in out],
-                    ended=[int(t.id) for t in ended],
-                )
-                await gate.room(seq)
-                pub.put_bytes(messages.encode(tm, check=False))
-                seq += 1
-                last_in = int(msg["seq"])
-                ctx.consumed(graph.DETECTIONS, last_in)
-                ctx.counters.update(frames=seq, tracks=len(out))
-                if end_at is not None and last_in >= end_at:
-                    done.set()
-
-    ender = asyncio.ensure_future(read_end())
-    reader = asyncio.ensure_future(read_detections())
-    stopper = asyncio.ensure_future(ctx.stopping.wait())
-    finisher = asyncio.ensure_future(done.wait())
-    try:
-        await asyncio.wait([reader, stopper, finisher], return_when=asyncio.FIRST_COMPLETED)
-        if reader.done() and reader.exception() is not None:
-            raise reader.exception()
-    finally:
-        for t in (ender, reader, stopper, finisher):
-            t.cancel()
-    ctx.flush_acks()
-    if not done.is_set():
+    stage = OneInputStage(ctx, ctx.keys.detections, graph.DETECTIONS, "fusion")
+    ctx.announce()
+    await await_consumers(ctx, graph.TRACKS)
+    if not await stage.run(handle):
         return 0
     ctx.end(graph.TRACKS, seq - 1)
     ctx.set_state("draining")
