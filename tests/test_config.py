@@ -95,3 +95,13 @@ def test_missing_site_file(tmp_path):
     r = subprocess.run([PEOPLEFLOW, "run", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "not found" in r.stderr
+
+
+def test_invalid_calibration_file_stops_run_with_one_line(tmp_path):
+    p = write_site(tmp_path, GOOD)
+    (tmp_path / "calibration.json").write_text('{"reference": "sick", "sensors": {"sick": {"x": "left"}}}')
+    r = subprocess.run([PEOPLEFLOW, "run", str(p), "--out", str(tmp_path / "out")],
+                       capture_output=True, text=True, timeout=60)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert "calibration.json" in lines[0] and "x must be a finite number" in lines[0]

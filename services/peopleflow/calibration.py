@@ -126,14 +126,6 @@ class CalibrationParams:
     drift_windows: int = 4
     drift_max_stderr_ppm: float = 20.0
 
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> CalibrationParams:
-        p = cls()
-        for k, v in d.items():
-            if k in cls.__dataclass_fields__ and k != "file":
-                cur = getattr(p, k)
-                setattr(p, k, type(cur)(v) if cur is not None and not isinstance(cur, str) else v)
-        return p
 
 
 @dataclass

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import os
 import signal
 import socket
@@ -56,14 +55,13 @@ class RunOptions:
 
 
 def calibration_offsets(site: Site) -> dict[str, float]:
-    """time_offset_ms of each sensor from the site's calibration file (0 where unknown)."""
+    """time_offset_ms of each sensor from the site's calibration file (0 where unknown).
+    An invalid file is a SiteError (one line, exit 2) before anything starts."""
     if site.calibration_file is None or not site.calibration_file.exists():
         return {}
-    try:
-        doc = json.loads(site.calibration_file.read_text())
-        return {k: float(v.get("time_offset_ms", 0.0)) for k, v in doc.get("sensors", {}).items()}
-    except (OSError, ValueError, AttributeError) as e:
-        raise SiteError(f"{site.calibration_file}: invalid calibration file: {e}") from None
+    from .io.calibration_file import read_calibration
+
+    return {k: v.time_offset_ms for k, v in read_calibration(site.calibration_file).sensors.items()}
 
 
 def first_stamp_ns(site: Site, sensor_id: str) -> int | None:

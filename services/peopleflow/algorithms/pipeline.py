@@ -14,7 +14,6 @@ tracks from scans in a script:
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -50,24 +49,6 @@ class SensorCal:
     y: float = 0.0
     yaw: float = 0.0
     time_offset_ms: float = 0.0
-
-
-def read_calibration(path: str | Path) -> dict[str, SensorCal]:
-    """calibration.json of the contract -> {sensor id: SensorCal}. Raises ValueError naming the file."""
-    p = Path(path)
-    try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
-        return calibration_from_dict(doc)
-    except (OSError, ValueError, TypeError, KeyError, AttributeError) as e:
-        raise ValueError(f"{p}: not a calibration file: {e}") from None
-
-
-def calibration_from_dict(doc: dict[str, Any]) -> dict[str, SensorCal]:
-    """The contract's JSON (or the calibration message's fields) -> {sensor id: SensorCal}."""
-    out = {}
-    for sid, v in doc["sensors"].items():
-        out[str(sid)] = SensorCal(float(v["x"]), float(v["y"]), float(v["yaw"]), float(v.get("time_offset_ms", 0.0)))
-    return out
 
 
 @dataclass

@@ -24,6 +24,7 @@ import sys
 import time
 from pathlib import Path
 
+from ..algorithms.params import from_dict
 from ..calibration import CalibrationParams, CalibrationResult, SensorRecording, calibrate
 from ..config import SiteError, load_site
 from ..io.calibration_file import (
@@ -56,7 +57,7 @@ def _params(site_params: dict, args: argparse.Namespace) -> CalibrationParams:
         raise SiteError(f"[calibration]: unknown key {unknown[0]!r} (expected file or one of "
                         f"{', '.join(CalibrationParams.__dataclass_fields__)})")
     try:
-        params = CalibrationParams.from_dict({k: v for k, v in site_params.items() if k != "file"})
+        params = from_dict(CalibrationParams, {k: v for k, v in site_params.items() if k != "file"})
     except (TypeError, ValueError) as e:
         raise SiteError(f"[calibration]: {e}") from None
     if params.motion not in ("auto", "fixed", "moving"):

@@ -80,14 +80,8 @@ def _looks_like_telegram(head: bytes | bytearray) -> bool:
     return all(0x41 <= head[i] <= 0x5A for i in range(1, min(n, 3)))
 
 
-class ColaBFramer:
-    """Splits a CoLa-B byte stream into payloads; resynchronises after garbage.
-
-    `feed(data)` then iterate `frames()`. Bad checksums and implausible headers are
-    counted in `damaged`; bytes skipped while hunting for the next frame in
-    `garbage_bytes`. After a bad frame the search restarts one byte after its magic,
-    so a truncated frame never costs the frame that follows it.
-    """
+class _Framer:
+    """The byte buffer and counters both CoLa framers share."""
 
     def __init__(self, max_len: int = MAX_FRAME):
         self.buf = bytearray()
@@ -102,13 +96,23 @@ class ColaBFramer:
     def pending(self) -> int:
         return len(self.buf)
 
+    def clear(self) -> None:
+        self.buf.clear()
+
+
+class ColaBFramer(_Framer):
+    """Splits a CoLa-B byte stream into payloads; resynchronises after garbage.
+
+    `feed(data)` then iterate `frames()`. Bad checksums and implausible headers are
+    counted in `damaged`; bytes skipped while hunting for the next frame in
+    `garbage_bytes`. After a bad frame the search restarts one byte after its magic,
+    so a truncated frame never costs the frame that follows it.
+    """
+
     def pending_telegram(self) -> bool:
         """True if the buffer holds the start of a telegram (counted as damaged at a disconnect)."""
         i = self.buf.find(COLA_B_MAGIC)
         return i >= 0 and (len(self.buf) < i + 9 or _looks_like_telegram(self.buf[i + 8 : i + 12]))
-
-    def clear(self) -> None:
-        self.buf.clear()
 
     def frames(self) -> Iterator[bytes]:
         buf = self.buf
@@ -152,32 +156,16 @@ class ColaBFramer:
         del self.buf[:1]
 
 
-class ColaAFramer:
+class ColaAFramer(_Framer):
     """Splits a CoLa-A byte stream (STX ... ETX) into payloads.
 
     A new STX before the ETX means the previous telegram was cut short: it is
     counted as damaged if it looked like a telegram, else as garbage.
     """
 
-    def __init__(self, max_len: int = MAX_FRAME):
-        self.buf = bytearray()
-        self.max_len = max_len
-        self.damaged = 0
-        self.garbage_bytes = 0
-        self.frames_ok = 0
-
-    def feed(self, data: bytes) -> None:
-        self.buf += data
-
-    def pending(self) -> int:
-        return len(self.buf)
-
     def pending_telegram(self) -> bool:
         i = self.buf.find(STX)
         return i >= 0 and _looks_like_telegram(self.buf[i + 1 : i + 4])
-
-    def clear(self) -> None:
-        self.buf.clear()
 
     def frames(self) -> Iterator[bytes]:
         buf = self.buf

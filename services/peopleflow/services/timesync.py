@@ -26,13 +26,13 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from .. import messages
 from ..algorithms import background as bg
 from ..algorithms import icp, temporal
+from ..algorithms.params import from_dict
 from .base import ServiceContext
 
 
@@ -48,14 +48,6 @@ class TimesyncParams:
     learn_scans: int = 500
     fg_push_m: float = 0.045
     background_every_s: float = 10.0
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> TimesyncParams:
-        p = cls()
-        for k, v in d.items():
-            if k in cls.__dataclass_fields__:
-                setattr(p, k, bool(v) if k == "refine" else type(getattr(p, k))(v))
-        return p
 
 
 def initial_calibration(ctx: ServiceContext) -> tuple[str, dict[str, dict[str, float]], str]:
@@ -173,7 +165,7 @@ class OffsetTracker:
 
 async def main(ctx: ServiceContext) -> int:
     site = ctx.site
-    params = TimesyncParams.from_dict(site.params("timesync"))
+    params = from_dict(TimesyncParams, site.params("timesync"))
     reference, sensors, where = initial_calibration(ctx)
     refine = params.refine if params.refine is not None else any(s.live for s in site.sensors)
     trackers: dict[str, OffsetTracker] = {}
