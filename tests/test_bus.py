@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 from pathlib import Path
 
 import pytest
@@ -10,7 +11,8 @@ import pytest
 from busutil import free_port, isolated_env, memory_site, python, unique_site_name
 from message_examples import examples
 from peopleflow import messages
-from peopleflow.bus import Bus
+from peopleflow.bus import Bus, Keys
+from peopleflow.config import parse_site
 
 HERE = Path(__file__).resolve().parent
 
@@ -96,3 +98,49 @@ async def test_liveliness_shows_who_is_up(bus_env):
         bus.announce()
         assert "test" in await asyncio.to_thread(bus.alive_services, 1.0)
         assert await bus.wait_for_services(["nobody"], timeout=0.5) == {"nobody"}
+
+
+def lossy_site(name: str, folder: Path, key: str, hz: float):
+    """The same site, but this process's zenoh drops every put on `key` above `hz` on its way out
+    (zenoh's own downsampling): a transport that loses samples, on demand."""
+    conf = folder / "lossy.json5"
+    conf.write_text(json.dumps({"downsampling": [
+        {"messages": ["put"], "flows": ["egress"], "rules": [{"key_expr": key, "freq": hz}]}]}))
+    raw = {"site": {"name": name}, "bus": {"config_file": conf.name},
+           "sensor": [{"id": "s0", "model": "sick_lms1xx", "source": "sim"}]}
+    return parse_site(raw, folder / "site.toml")
+
+
+async def test_reliable_stream_survives_a_lossy_transport(bus_env, tmp_path):
+    """Zenoh's reliability is per hop: samples lost on the way are fetched back from the
+    publisher's cache, in order; a best-effort stream over the same transport does lose them."""
+    name = unique_site_name("loss")
+    site = memory_site(name)
+    keys = Keys(name)
+    lossy = lossy_site(name, tmp_path, f"{keys.root}/sensor/**", 200.0)
+    n = 1500
+    async with Bus(site, "sub", listen=True) as rx:
+        reliable_in = rx.subscribe(keys.scan("s0"))
+        best_effort_in = rx.subscribe(keys.foreground("s0"))
+        async with Bus(lossy, "pub") as tx:
+            reliable_out = tx.publisher(keys.scan("s0"), reliable=True)
+            best_effort_out = tx.publisher(keys.foreground("s0"), reliable=False)
+            await asyncio.sleep(1.0)  # discovery both ways
+            scan = examples()["scan"]
+            for seq in range(n):
+                payload = messages.encode({**scan, "seq": seq})
+                reliable_out.put_bytes(payload)
+                best_effort_out.put_bytes(payload)
+                if seq % 50 == 0:
+                    await asyncio.sleep(0.001)
+            got: list[int] = []
+            async with asyncio.timeout(30):
+                async for _key, msg in reliable_in.messages():
+                    got.append(msg["seq"])
+                    if len(got) == n:
+                        break
+            await asyncio.sleep(0.5)
+            lost_best_effort = n - len(best_effort_in.drain_nowait())
+    assert got == list(range(n)), "every reliable sample arrives, once, in order"
+    assert reliable_in.missed == 0
+    assert lost_best_effort > n // 2, f"the injected loss is real (best effort lost only {lost_best_effort})"

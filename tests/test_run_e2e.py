@@ -117,7 +117,39 @@ def test_a_crashed_service_is_restarted_and_sigterm_stops_cleanly(tmp_path):
     assert summary is not None and summary.statistics.message_count > 0, "the capture is closed and indexed"
 
 
-async def _kill_tracking_and_watch(site, endpoint: str) -> list[int]:
+@pytest.mark.slow
+def test_fast_run_finishes_when_a_stage_crashes(tmp_path):
+    """--fast with a stage SIGKILLed mid-run: the restarted stage rejoins the flow control (its
+    producers stop waiting for what it can no longer receive), the run ends by itself, and the
+    capture still holds every scan."""
+    site_path = simulated_site(tmp_path / "sim", 300.0)
+    site = load_site(site_path)
+    out = tmp_path / "out"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen([PEOPLEFLOW, "run", str(site_path), "--out", str(out), "--fast"],
+                            env=isolated_env(endpoint), stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        pids = asyncio.run(_kill_tracking_and_watch(site, endpoint, after_frames=1500))
+        _, err = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert len(pids) >= 2 and pids[0] != pids[-1], f"tracking was not restarted: pids seen {pids}"
+    assert proc.returncode == 0, err[-3000:]
+    assert "restarting" in err
+    expected = log_lines(site_path)
+    got = scan_seqs(out / "capture.mcap")
+    for sensor, n in expected.items():
+        assert got[sensor] == list(range(n)), f"{sensor}: scans missing or out of order"
+    rows = list(csv.DictReader((out / "tracks.csv").open()))
+    last_ms = max(float(r["t_ms"]) for r in rows)
+    first_ms = min(float(r["t_ms"]) for r in rows)
+    assert last_ms - first_ms > 200_000, "the restarted tracking went on to the end of the log"
+
+
+async def _kill_tracking_and_watch(site, endpoint: str, after_frames: int = 0) -> list[int]:
+    """SIGKILL the tracking process once it reports `after_frames` frames; the pids it ran as."""
     import os
 
     os.environ["PEOPLEFLOW_BUS"] = endpoint
@@ -130,6 +162,8 @@ async def _kill_tracking_and_watch(site, endpoint: str) -> list[int]:
                 async for _key, msg in sub.messages():
                     pid = msg["counters"].get("pid")
                     if msg["state"] != "running" or pid is None:
+                        continue
+                    if not pids and msg["counters"].get("frames", 0) < after_frames:
                         continue
                     if not pids or pids[-1] != pid:
                         pids.append(pid)

@@ -19,7 +19,16 @@ zenoh-python calls subscribers on its own threads; `Subscription` hands samples
 to the asyncio loop in batches (one `call_soon_threadsafe` per wake-up, not per
 sample). Publishers choose QoS on purpose: `reliable=True` (replay, recording,
 events) blocks the publisher rather than drop; `reliable=False` (live sensor
-paths) drops the oldest under congestion to keep latency low.
+paths) drops under congestion to keep latency low.
+
+Reliable is end to end, not only hop by hop: zenoh's reliability stops at each
+link (a link closed under load, or a transport re-opened, loses what was in
+flight, and zenoh says so itself), so reliable publishers are zenoh-ext
+`AdvancedPublisher`s that keep their last CACHE_SAMPLES samples and announce
+their sequence numbers (sporadic heartbeat), and every subscriber is an
+`AdvancedSubscriber` that notices a gap and fetches the missing samples from
+that cache, delivering in order. What cannot be recovered is counted in
+`Subscription.missed`. Best-effort publishers stay plain (nothing to recover).
 """
 
 from __future__ import annotations
@@ -35,12 +44,20 @@ from dataclasses import dataclass
 from typing import Any
 
 import zenoh
+import zenoh.ext as zext
 
 from . import messages
 from .config import BusConfig, Site
 
 PREFIX = "pf"
 ENV_ENDPOINT = "PEOPLEFLOW_BUS"  # overrides the site's [bus] endpoint (tests, several runs on one host)
+# A reliable publisher's recovery cache: well over the --fast flow window (base.FLOW_WINDOW
+# messages in flight), and about 10 s of a 25 Hz live stream.
+CACHE_SAMPLES = 512
+HEARTBEAT_S = 0.1  # sporadic heartbeat: lets a subscriber notice a lost last sample
+# A blocked reliable link is closed after this long (zenoh's default is 5 s, which a
+# loaded 2-core host can reach; the recovery cache covers a close, but not closing is better).
+BLOCK_BEFORE_CLOSE_US = 60_000_000
 
 
 def site_prefix(site: str) -> str:
@@ -134,6 +151,9 @@ def zenoh_config(bus: BusConfig, listen: bool = False) -> zenoh.Config:
     endpoint = endpoint_for(bus)
     conf.insert_json5("mode", json.dumps(bus.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
+    if not bus.config_file:
+        conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
+                          json.dumps(BLOCK_BEFORE_CLOSE_US))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps([endpoint, *bus.listen]))
         conf.insert_json5("connect/endpoints", json.dumps(list(bus.connect)))
@@ -145,6 +165,17 @@ def zenoh_config(bus: BusConfig, listen: bool = False) -> zenoh.Config:
         conf.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": -1}))
         conf.insert_json5("connect/exit_on_failure", json.dumps({"router": False, "peer": False, "client": False}))
     return conf
+
+
+_log_ready = False
+
+
+def _init_zenoh_log() -> None:
+    """Let zenoh's own errors (a link closed, a session lost) reach stderr; RUST_LOG=warn for more."""
+    global _log_ready
+    if not _log_ready:
+        _log_ready = True
+        zenoh.init_log_from_env_or("error")
 
 
 class Subscription:
@@ -168,7 +199,13 @@ class Subscription:
         self._closed = False
         self.received = 0
         self.bad = 0
-        self._sub = session.declare_subscriber(key, self._on_sample)
+        self.missed = 0  # samples of reliable publishers lost and not recovered
+        self._sub = zext.declare_advanced_subscriber(
+            session, key, self._on_sample, recovery=zext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+        self._misses = self._sub.sample_miss_listener(self._on_miss)
+
+    def _on_miss(self, miss: zext.Miss) -> None:  # zenoh thread
+        self.missed += miss.nb
 
     def _on_sample(self, sample: zenoh.Sample) -> None:  # zenoh thread
         if self._buf.maxlen is not None and len(self._buf) == self._buf.maxlen:
@@ -220,10 +257,11 @@ class Subscription:
         if not self._closed:
             self._closed = True
             self._event.set()
-            try:
-                self._sub.undeclare()
-            except zenoh.ZError:
-                pass
+            for handle in (self._misses, self._sub):
+                try:
+                    handle.undeclare()
+                except zenoh.ZError:
+                    pass
 
 
 @dataclass
@@ -237,6 +275,12 @@ class Publisher:
 
     def put_bytes(self, payload: bytes) -> None:
         self._pub.put(payload)
+
+    def close(self) -> None:
+        try:
+            self._pub.undeclare()
+        except zenoh.ZError:
+            pass
 
 
 class Bus:
@@ -253,6 +297,7 @@ class Bus:
         self._listen = listen
         self.session: zenoh.Session | None = None
         self._subs: list[Subscription] = []
+        self._pubs: list[Publisher] = []
         self._token = None
         self._loop: asyncio.AbstractEventLoop | None = None
 
@@ -265,25 +310,32 @@ class Bus:
 
     def open(self) -> Bus:
         self._loop = asyncio.get_running_loop()
+        _init_zenoh_log()
         self.session = zenoh.open(zenoh_config(self.site.bus, listen=self._listen))
         return self
 
     def publisher(self, key: str, reliable: bool = True, express: bool = False, check: bool = True) -> Publisher:
         assert self.session is not None
         if reliable:
-            qos = dict(
+            pub = zext.declare_advanced_publisher(
+                self.session, key, express=express,
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,
                 priority=zenoh.Priority.DATA,
+                cache=zext.CacheConfig(CACHE_SAMPLES),
+                sample_miss_detection=zext.MissDetectionConfig(sporadic_heartbeat=HEARTBEAT_S),
+                publisher_detection=True,
             )
         else:
-            qos = dict(
+            pub = self.session.declare_publisher(
+                key, express=express,
                 congestion_control=zenoh.CongestionControl.DROP,
                 reliability=zenoh.Reliability.BEST_EFFORT,
                 priority=zenoh.Priority.DATA_HIGH,
             )
-        pub = self.session.declare_publisher(key, express=express, **qos)
-        return Publisher(key, pub, check)
+        publisher = Publisher(key, pub, check)
+        self._pubs.append(publisher)
+        return publisher
 
     def subscribe(self, key: str, max_pending: int | None = None) -> Subscription:
         """Subscribe to a key expression; `max_pending` bounds the backlog of a live path (oldest dropped)."""
@@ -291,6 +343,10 @@ class Bus:
         sub = Subscription(self.session, key, self._loop, max_pending)
         self._subs.append(sub)
         return sub
+
+    def missed(self) -> int:
+        """Samples of reliable publishers this process lost for good (see Subscription.missed)."""
+        return sum(s.missed for s in self._subs)
 
     def announce(self) -> None:
         """Declare this service alive. Call after its subscribers are declared."""
@@ -318,9 +374,14 @@ class Bus:
             await asyncio.sleep(0.05)
 
     def close(self) -> None:
+        # Undeclare first: a session closed (or a process exiting) with advanced
+        # publishers or subscribers still declared can hang.
         for s in self._subs:
             s.close()
         self._subs.clear()
+        for p in self._pubs:
+            p.close()
+        self._pubs.clear()
         if self._token is not None:
             try:
                 self._token.undeclare()

@@ -26,6 +26,8 @@ from . import graph
 from .bus import ENV_ENDPOINT, Bus, endpoint_for
 from .config import Site, SiteError
 
+ENV_SUPERVISOR = "PEOPLEFLOW_SUPERVISOR_PID"  # tells a service who started it (commands/service.py)
+
 STOP_GRACE_S = 10.0
 RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 5.0, 10.0, 30.0)
 MAX_RESTARTS = 8
@@ -122,6 +124,7 @@ class Supervisor:
         env = dict(os.environ)
         env[ENV_ENDPOINT] = self.endpoint
         env.setdefault("PYTHONUNBUFFERED", "1")
+        env[ENV_SUPERVISOR] = str(os.getpid())
         child.proc = subprocess.Popen(child.argv, env=env, stdin=subprocess.DEVNULL)
         child.started_at = time.time()
         child.exit_code = None

@@ -7,13 +7,17 @@ that sensor's live driver (tcp://, serial://) or log replayer (file:, rosbag:, m
 from __future__ import annotations
 
 import argparse
+import ctypes
 import importlib
+import os
+import signal
 import sys
 from pathlib import Path
 
 from .. import graph
 from ..config import load_site
 from ..services.base import ServiceOptions, run_service
+from ..supervisor import ENV_SUPERVISOR
 
 STAGE_MODULES = {
     "recorder": "peopleflow.services.recorder",
@@ -38,7 +42,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--time-offset-ms", type=float, default=0.0, help="this sensor's clock offset, for replay pacing")
 
 
+PR_SET_PDEATHSIG = 1
+
+
+def stop_with_supervisor() -> None:
+    """A service started by `run` gets SIGTERM (its clean stop) when the supervisor dies, even by
+    SIGKILL: no orphaned graph keeps a port, a capture file or a --fast flow window held."""
+    parent = os.environ.get(ENV_SUPERVISOR)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(parent):  # it died before the call above
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def main(args: argparse.Namespace) -> int:
+    stop_with_supervisor()
     site = load_site(args.site)
     extra = {"t0_ns": args.t0_ns, "start_at": args.start_at, "time_offset_ms": args.time_offset_ms,
              "resume": args.resume}

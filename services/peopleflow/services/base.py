@@ -53,11 +53,14 @@ class ServiceContext:
         self._status_seq = 0
         self._flow_pub: Publisher | None = None
         self._flow_seq = 0
+        self._end_pub: Publisher | None = None
+        self._end_seq = 0
         self._acked: dict[str, int] = {}
         self._ack_dirty = False
         self._ack_task: asyncio.TimerHandle | None = None
         self._flow_subs: dict[str, Any] = {}
         self._flow_tasks: list[asyncio.Future] = []
+        self._gates: list[FlowGate] = []
         self.acks: dict[str, dict[str, int]] = {}  # consumer -> stream -> acked seq
         self.acks_changed = asyncio.Event()
 
@@ -72,6 +75,8 @@ class ServiceContext:
         """Declare the service alive: call once its subscribers exist."""
         self.bus.announce()
         self.set_state("running")
+        if self.options.fast:
+            self._publish_flow(joined=True)
 
     def set_state(self, state: str, message: str = "") -> None:
         self.state, self.message = state, message
@@ -79,6 +84,9 @@ class ServiceContext:
 
     def publish_status(self) -> None:
         self.counters["cpu_s"] = round(time.process_time(), 3)
+        missed = self.bus.missed()
+        if missed:
+            self.counters["missed"] = missed
         msg = messages.make(
             "status", self.name, self._status_seq, time.time_ns(),
             service=self.name, state=self.state, message=self.message,
@@ -93,8 +101,11 @@ class ServiceContext:
     # --- flow control (only --fast replays wait on it; acks are cheap and always sent) ---
 
     def consumed(self, stream: str, seq: int) -> None:
-        """Record that the message `seq` of `stream` is fully processed (outputs published)."""
-        if seq > self._acked.get(stream, -1):
+        """Record that the message `seq` of `stream` is fully processed (outputs published).
+
+        The latest, not the highest: a restarted producer counts from 0 again and must see
+        its consumers move on (a stream arrives in order, so within one producer the two agree)."""
+        if seq != self._acked.get(stream):
             self._acked[stream] = seq
             self._ack_dirty = True
             if self._ack_task is None:
@@ -105,9 +116,14 @@ class ServiceContext:
         if not self._ack_dirty:
             return
         self._ack_dirty = False
+        self._publish_flow()
+
+    def _publish_flow(self, joined: bool = False) -> None:
         if self._flow_pub is None:
             self._flow_pub = self.bus.publisher(self.keys.flow(self.name))
-        msg = messages.make("flow", self.name, self._flow_seq, time.time_ns(), service=self.name, acked=dict(self._acked))
+        extra = {"joined": True} if joined else {}
+        msg = messages.make("flow", self.name, self._flow_seq, time.time_ns(), service=self.name,
+                            acked=dict(self._acked), **extra)
         self._flow_seq += 1
         self._flow_pub.put(msg)
 
@@ -119,18 +135,29 @@ class ServiceContext:
                 sub = self.bus.subscribe(self.keys.flow(name))
                 self._flow_subs[name] = sub
                 self._flow_tasks.append(asyncio.ensure_future(self._read_acks(sub)))
-        return FlowGate(self, stream, consumers, window)
+        gate = FlowGate(self, stream, consumers, window)
+        self._gates.append(gate)
+        return gate
 
     async def _read_acks(self, sub) -> None:
         async for _key, msg in sub.messages():
             if msg["kind"] == "flow":
-                self.acks.setdefault(msg["service"], {}).update(msg["acked"])
+                acked = self.acks.setdefault(msg["service"], {})
+                acked.update(msg["acked"])
+                if msg.get("joined"):
+                    # A consumer (re)started: what went out before it listened never reaches it.
+                    for g in self._gates:
+                        if msg["service"] in g.consumers:
+                            acked[g.stream] = max(acked.get(g.stream, -1), g.sent)
                 self.acks_changed.set()
 
     def end(self, stream: str, last_seq: int) -> None:
         """Publish the end-of-stream marker of a stream this service produced."""
-        pub = self.bus.publisher(self.keys.end(self.name))
-        pub.put(messages.make("end", self.name, 0, time.time_ns(), stream=stream, last_seq=int(last_seq)))
+        if self._end_pub is None:
+            self._end_pub = self.bus.publisher(self.keys.end(self.name))
+        self._end_pub.put(messages.make("end", self.name, self._end_seq, time.time_ns(), stream=stream,
+                                        last_seq=int(last_seq)))
+        self._end_seq += 1
 
 
 class FlowGate:
@@ -140,11 +167,13 @@ class FlowGate:
     returns once every consumer of the stream (graph.consumers) has acknowledged
     `seq - window` or later. Outside --fast it returns at once. `await
     gate.drained(last_seq)` waits until every consumer has acknowledged the end.
+    Both stop waiting once the service is asked to stop.
     """
 
     def __init__(self, ctx: ServiceContext, stream: str, consumers: tuple[str, ...], window: int):
         self.ctx, self.stream, self.consumers, self.window = ctx, stream, consumers, window
         self.enabled = ctx.options.fast
+        self.sent = -1  # the latest seq let through
 
     def min_acked(self) -> int:
         return min((self.ctx.acks.get(c, {}).get(self.stream, -1) for c in self.consumers), default=1 << 62)
@@ -152,25 +181,27 @@ class FlowGate:
     async def room(self, seq: int) -> None:
         if not self.enabled:
             return
-        while seq - self.min_acked() > self.window:
+        stopping = self.ctx.stopping
+        while seq - self.min_acked() > self.window and not stopping.is_set():
             self.ctx.acks_changed.clear()
             if seq - self.min_acked() <= self.window:
                 break
             await self.ctx.acks_changed.wait()
+        self.sent = max(self.sent, seq)
 
     async def drained(self, last_seq: int, timeout: float | None = None) -> bool:
         if not self.enabled:
             return True
         try:
             async with asyncio.timeout(timeout):
-                while self.min_acked() < last_seq:
+                while self.min_acked() < last_seq and not self.ctx.stopping.is_set():
                     self.ctx.acks_changed.clear()
                     if self.min_acked() >= last_seq:
                         break
                     await self.ctx.acks_changed.wait()
         except TimeoutError:
             return False
-        return True
+        return self.min_acked() >= last_seq
 
 
 ServiceMain = Callable[[ServiceContext], Awaitable[int | None]]
@@ -187,6 +218,7 @@ async def _serve(site: Site, name: str, main: ServiceMain, options: ServiceOptio
             if ctx.stopping.is_set() and task is not None:
                 task.cancel()
             ctx.stopping.set()
+            ctx.acks_changed.set()  # a producer waiting on its flow window stops waiting
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError):
