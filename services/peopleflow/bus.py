@@ -40,9 +40,10 @@ import socket
 import threading
 from collections import deque
 from collections.abc import AsyncIterator, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
+import msgpack
 import zenoh
 import zenoh.ext as zext
 
@@ -171,9 +172,10 @@ _log_ready = False
 
 
 def _init_zenoh_log() -> None:
-    """Let zenoh's own errors (a link closed, a session lost) reach stderr; RUST_LOG=warn for more."""
+    """zenoh's own log (links, sessions) when RUST_LOG asks for it, e.g. RUST_LOG=zenoh=warn.
+    Off by default: zenoh logs to stdout, where commands such as `events` print their output."""
     global _log_ready
-    if not _log_ready:
+    if not _log_ready and os.environ.get("RUST_LOG"):
         _log_ready = True
         zenoh.init_log_from_env_or("error")
 
@@ -223,8 +225,14 @@ class Subscription:
 
     def drain_nowait(self) -> list[tuple[str, bytes]]:
         out = []
-        while self._buf:
-            out.append(self._buf.popleft())
+        buf = self._buf
+        while buf:
+            key, payload = buf.popleft()
+            batch = unpack_batch(payload)
+            if batch is None:
+                out.append((key, payload))
+            else:
+                out.extend((key, p) for p in batch)
         self.received += len(out)
         return out
 
@@ -264,20 +272,67 @@ class Subscription:
                     pass
 
 
+# Batches (--fast): what a publisher puts in one turn of the event loop goes out as one
+# zenoh sample, a msgpack array of the encoded messages (a message itself is a msgpack
+# map, so the first byte tells them apart); subscribers hand the messages on one by one.
+# Per-sample costs (zenoh's put, its callback thread, the GIL hand-over) were most of the
+# bus's share of a --fast run.
+BATCH_BYTES = 64 * 1024  # zenoh's own batch size: a fuller batch goes out at once
+BATCH_MESSAGES = 256
+_ARRAY_FIRST_BYTES = frozenset([*range(0x90, 0xA0), 0xDC, 0xDD])
+
+
+def pack_batch(payloads: list[bytes]) -> bytes:
+    return msgpack.packb(payloads, use_bin_type=True)
+
+
+def unpack_batch(payload: bytes) -> list[bytes] | None:
+    """The messages of a batch sample; None when the payload is not a batch."""
+    if not payload or payload[0] not in _ARRAY_FIRST_BYTES:
+        return None
+    try:
+        items = msgpack.unpackb(payload, raw=False)
+    except Exception:  # not msgpack at all: a bad message, the consumer reports it
+        return None
+    if isinstance(items, list) and all(type(i) is bytes for i in items):
+        return items
+    return None
+
+
 @dataclass
 class Publisher:
     key: str
     _pub: Any
     check: bool = True
+    batch: bool = False
+    _pending: list[bytes] = field(default_factory=list)
+    _pending_bytes: int = 0
 
     def put(self, msg: dict[str, Any]) -> None:
-        self._pub.put(messages.encode(msg, check=self.check))
+        self.put_bytes(messages.encode(msg, check=self.check))
 
     def put_bytes(self, payload: bytes) -> None:
-        self._pub.put(payload)
+        if not self.batch:
+            self._pub.put(payload)
+            return
+        if not self._pending:
+            asyncio.get_running_loop().call_soon(self.flush)
+        self._pending.append(payload)
+        self._pending_bytes += len(payload)
+        if self._pending_bytes >= BATCH_BYTES or len(self._pending) >= BATCH_MESSAGES:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send what is batched now (also called by the event loop after the turn that put it)."""
+        pending = self._pending
+        if not pending:
+            return
+        self._pending, self._pending_bytes = [], 0
+        self._pub.put(pending[0] if len(pending) == 1 else pack_batch(pending))
 
     def close(self) -> None:
         try:
+            self.flush()
             self._pub.undeclare()
         except zenoh.ZError:
             pass
@@ -314,7 +369,9 @@ class Bus:
         self.session = zenoh.open(zenoh_config(self.site.bus, listen=self._listen))
         return self
 
-    def publisher(self, key: str, reliable: bool = True, express: bool = False, check: bool = True) -> Publisher:
+    def publisher(self, key: str, reliable: bool = True, express: bool = False, check: bool = True,
+                  batch: bool = False) -> Publisher:
+        """`batch=True` (--fast data streams) sends what one loop turn puts as one sample (see BATCH_BYTES)."""
         assert self.session is not None
         if reliable:
             pub = zext.declare_advanced_publisher(
@@ -333,7 +390,7 @@ class Bus:
                 reliability=zenoh.Reliability.BEST_EFFORT,
                 priority=zenoh.Priority.DATA_HIGH,
             )
-        publisher = Publisher(key, pub, check)
+        publisher = Publisher(key, pub, check, batch)
         self._pubs.append(publisher)
         return publisher
 
@@ -343,6 +400,11 @@ class Bus:
         sub = Subscription(self.session, key, self._loop, max_pending)
         self._subs.append(sub)
         return sub
+
+    def flush(self) -> None:
+        """Send every batch still held (before a message that must not overtake them)."""
+        for p in self._pubs:
+            p.flush()
 
     def missed(self) -> int:
         """Samples of reliable publishers this process lost for good (see Subscription.missed)."""

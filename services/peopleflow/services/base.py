@@ -153,6 +153,7 @@ class ServiceContext:
 
     def end(self, stream: str, last_seq: int) -> None:
         """Publish the end-of-stream marker of a stream this service produced."""
+        self.bus.flush()  # the end marker must not overtake the stream's last batch
         if self._end_pub is None:
             self._end_pub = self.bus.publisher(self.keys.end(self.name))
         self._end_pub.put(messages.make("end", self.name, self._end_seq, time.time_ns(), stream=stream,

@@ -119,8 +119,9 @@ async def main(ctx: ServiceContext) -> int:
     subs.append(("calibration", "", ctx.bus.subscribe(ctx.keys.calibration)))
     subs.append(("end", "", ctx.bus.subscribe(ctx.keys.end("*"))))
     subs.append(("tracks", "", ctx.bus.subscribe(ctx.keys.tracks)))
-    fg_pub = {s.id: ctx.bus.publisher(ctx.keys.foreground(s.id), reliable=fast, check=False) for s in site.sensors}
-    det_pub = ctx.bus.publisher(ctx.keys.detections, reliable=True, check=False)
+    fg_pub = {s.id: ctx.bus.publisher(ctx.keys.foreground(s.id), reliable=fast, check=False, batch=fast)
+              for s in site.sensors}
+    det_pub = ctx.bus.publisher(ctx.keys.detections, reliable=True, check=False, batch=fast)
     gate = ctx.gate(graph.DETECTIONS)
 
     async def pump(what: str, sensor: str, sub) -> None:

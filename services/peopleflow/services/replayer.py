@@ -58,8 +58,8 @@ def records(sensor: Sensor, ctx: ServiceContext, stats: ReadStats):
 async def main(ctx: ServiceContext, sensor: Sensor) -> int:
     opts = ctx.options
     scan_stream, odom_stream = graph.scan_stream(sensor.id), graph.odom_stream(sensor.id)
-    scan_pub = ctx.bus.publisher(ctx.keys.scan(sensor.id), reliable=True, check=False)
-    odom_pub = ctx.bus.publisher(ctx.keys.odom(sensor.id), reliable=True, check=False)
+    scan_pub = ctx.bus.publisher(ctx.keys.scan(sensor.id), reliable=True, check=False, batch=opts.fast)
+    odom_pub = ctx.bus.publisher(ctx.keys.odom(sensor.id), reliable=True, check=False, batch=opts.fast)
     scan_gate, odom_gate = ctx.gate(scan_stream), ctx.gate(odom_stream)
     ctx.announce()
     missing = await ctx.bus.wait_for_services(graph.consumers(ctx.site, scan_stream, opts.graph), WAIT_FOR_CONSUMERS_S)

@@ -72,7 +72,7 @@ def step(tracker: Tracker, msg: dict[str, Any]) -> tuple[list[TrackOut], list[Tr
 async def main(ctx: ServiceContext) -> int:
     params = Params.from_site(ctx.site)
     tracker = Tracker(params.tracking, params.clustering)
-    pub = ctx.bus.publisher(ctx.keys.tracks, reliable=True, check=False)
+    pub = ctx.bus.publisher(ctx.keys.tracks, reliable=True, check=False, batch=ctx.options.fast)
     gate = ctx.gate(graph.TRACKS)
     seq = 0
     ctx.counters.update(frames=0, tracks=0, bad=0)
