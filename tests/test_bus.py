@@ -144,3 +144,31 @@ async def test_reliable_stream_survives_a_lossy_transport(bus_env, tmp_path):
     assert got == list(range(n)), "every reliable sample arrives, once, in order"
     assert reliable_in.missed == 0
     assert lost_best_effort > n // 2, f"the injected loss is real (best effort lost only {lost_best_effort})"
+
+
+async def test_batched_publisher_delivers_each_message_in_order(bus_env):
+    """--fast publishers send one sample per loop turn; subscribers see the messages one by one,
+    in order, and a bad payload among them is counted as before."""
+    site = memory_site()
+    async with Bus(site, "test", listen=True) as bus:
+        sub = bus.subscribe(bus.keys.scan("s0"))
+        pub = bus.publisher(bus.keys.scan("s0"), batch=True)
+        await asyncio.sleep(0.3)
+        scan = examples()["scan"]
+        n = 3000
+        for seq in range(n):
+            pub.put({**scan, "seq": seq})
+            if seq % 500 == 499:
+                await asyncio.sleep(0)  # a loop turn: the batch goes out
+        pub.put_bytes(b"\x93\x01\x02")  # a msgpack array that is not a batch: one bad message
+        pub.put({**scan, "seq": n})
+        bus.flush()
+        got, bad = [], []
+        async with asyncio.timeout(20):
+            async for _key, msg in sub.messages(on_bad=lambda k, e: bad.append(k)):
+                got.append(msg["seq"])
+                if msg["seq"] == n:
+                    break
+    assert got == list(range(n + 1))
+    assert len(bad) == 1
+    assert sub.samples < n / 10, f"{sub.samples} samples for {n} messages: not batched"

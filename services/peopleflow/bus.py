@@ -199,7 +199,8 @@ class Subscription:
         self._event = asyncio.Event()
         self._pending = False
         self._closed = False
-        self.received = 0
+        self.received = 0  # messages (a batch sample holds several)
+        self.samples = 0  # zenoh samples
         self.bad = 0
         self.missed = 0  # samples of reliable publishers lost and not recovered
         self._sub = zext.declare_advanced_subscriber(
@@ -210,6 +211,7 @@ class Subscription:
         self.missed += miss.nb
 
     def _on_sample(self, sample: zenoh.Sample) -> None:  # zenoh thread
+        self.samples += 1
         if self._buf.maxlen is not None and len(self._buf) == self._buf.maxlen:
             self.dropped += 1
         self._buf.append((str(sample.key_expr), sample.payload.to_bytes()))
