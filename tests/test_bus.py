@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import asyncio
-import json
+import contextlib
 from pathlib import Path
 
 import pytest
@@ -12,7 +12,6 @@ from busutil import free_port, isolated_env, memory_site, python, unique_site_na
 from message_examples import examples
 from peopleflow import messages
 from peopleflow.bus import Bus, Keys
-from peopleflow.config import parse_site
 
 HERE = Path(__file__).resolve().parent
 
@@ -100,50 +99,94 @@ async def test_liveliness_shows_who_is_up(bus_env):
         assert await bus.wait_for_services(["nobody"], timeout=0.5) == {"nobody"}
 
 
-def lossy_site(name: str, folder: Path, key: str, hz: float):
-    """The same site, but this process's zenoh drops every put on `key` above `hz` on its way out
-    (zenoh's own downsampling): a transport that loses samples, on demand."""
-    conf = folder / "lossy.json5"
-    conf.write_text(json.dumps({"downsampling": [
-        {"messages": ["put"], "flows": ["egress"], "rules": [{"key_expr": key, "freq": hz}]}]}))
-    raw = {"site": {"name": name}, "bus": {"config_file": conf.name},
-           "sensor": [{"id": "s0", "model": "sick_lms1xx", "source": "sim"}]}
-    return parse_site(raw, folder / "site.toml")
+class LinkCutter:
+    """A TCP relay on loopback in front of a zenoh endpoint. `cut()` aborts every connection
+    through it, as a link closed under load does: what was in flight is lost, and zenoh
+    opens a new session on its own."""
+
+    def __init__(self, target_port: int):
+        self.target_port = target_port
+        self.port = free_port()
+        self._writers: list[asyncio.StreamWriter] = []
+        self._server: asyncio.AbstractServer | None = None
+
+    async def __aenter__(self) -> LinkCutter:
+        self._server = await asyncio.start_server(self._relay, "127.0.0.1", self.port)
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        self.cut()
+        assert self._server is not None
+        self._server.close()
+
+    async def _relay(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        up_reader, up_writer = await asyncio.open_connection("127.0.0.1", self.target_port)
+        self._writers += [writer, up_writer]
+
+        async def pump(src: asyncio.StreamReader, dst: asyncio.StreamWriter) -> None:
+            with contextlib.suppress(ConnectionError, OSError):
+                while data := await src.read(1 << 16):
+                    dst.write(data)
+                    await dst.drain()
+            dst.transport.abort()
+
+        await asyncio.gather(pump(reader, up_writer), pump(up_reader, writer))
+
+    def cut(self) -> None:
+        for w in self._writers:
+            w.transport.abort()
+        self._writers.clear()
 
 
-async def test_reliable_stream_survives_a_lossy_transport(bus_env, tmp_path):
-    """Zenoh's reliability is per hop: samples lost on the way are fetched back from the
-    publisher's cache, in order; a best-effort stream over the same transport does lose them."""
-    name = unique_site_name("loss")
+async def test_reliable_stream_survives_a_cut_link(bus_env, monkeypatch):
+    """Zenoh's reliability is per hop: when the link under a session is cut mid-stream, the
+    samples in flight are fetched back from the publisher's cache, in order, once zenoh has
+    reconnected; a best-effort stream on the same link loses them."""
+    name = unique_site_name("cut")
     site = memory_site(name)
     keys = Keys(name)
-    lossy = lossy_site(name, tmp_path, f"{keys.root}/sensor/**", 200.0)
-    n = 1500
-    async with Bus(site, "sub", listen=True) as rx:
+    n, window, cut_at = 1500, 256, 500
+    got: list[int] = []
+    async with Bus(site, "sub", listen=True) as rx, LinkCutter(int(bus_env.rsplit(":", 1)[1])) as cutter:
         reliable_in = rx.subscribe(keys.scan("s0"))
         best_effort_in = rx.subscribe(keys.foreground("s0"))
-        async with Bus(lossy, "pub") as tx:
+        rx.announce()
+
+        async def receive() -> None:
+            async for _key, msg in reliable_in.messages():
+                got.append(msg["seq"])
+                if len(got) == n:
+                    return
+
+        # the publisher reaches the subscriber through the cutter only (no gossip of its own port)
+        monkeypatch.setenv("PEOPLEFLOW_BUS", f"tcp/127.0.0.1:{cutter.port}")
+        async with Bus(site, "pub") as tx:
             reliable_out = tx.publisher(keys.scan("s0"), reliable=True)
             best_effort_out = tx.publisher(keys.foreground("s0"), reliable=False)
-            await asyncio.sleep(1.0)  # discovery both ways
+            assert not await tx.wait_for_services(["sub"], timeout=20)
+            await asyncio.sleep(0.5)
+            receiver = asyncio.ensure_future(receive())
             scan = examples()["scan"]
-            for seq in range(n):
-                payload = messages.encode({**scan, "seq": seq})
-                reliable_out.put_bytes(payload)
-                best_effort_out.put_bytes(payload)
-                if seq % 50 == 0:
-                    await asyncio.sleep(0.001)
-            got: list[int] = []
-            async with asyncio.timeout(30):
-                async for _key, msg in reliable_in.messages():
-                    got.append(msg["seq"])
-                    if len(got) == n:
-                        break
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(60):
+                    for seq in range(n):
+                        while seq - len(got) > window:  # a --fast producer's flow window
+                            await asyncio.sleep(0.005)
+                        if seq == cut_at:
+                            cutter.cut()
+                        payload = messages.encode({**scan, "seq": seq})
+                        reliable_out.put_bytes(payload)
+                        best_effort_out.put_bytes(payload)
+                        if seq % 20 == 0:
+                            await asyncio.sleep(0.001)
+                    await receiver
+            receiver.cancel()
             await asyncio.sleep(0.5)
             lost_best_effort = n - len(best_effort_in.drain_nowait())
-    assert got == list(range(n)), "every reliable sample arrives, once, in order"
+    assert got == list(range(n)), (f"every reliable sample arrives, once, in order: {len(got)} of {n}, "
+                                   f"{reliable_in.missed} missed, last {got[-1:]}")
     assert reliable_in.missed == 0
-    assert lost_best_effort > n // 2, f"the injected loss is real (best effort lost only {lost_best_effort})"
+    assert lost_best_effort > 0, "the cut lost nothing in flight: the test did not test"
 
 
 async def test_batched_publisher_delivers_each_message_in_order(bus_env):

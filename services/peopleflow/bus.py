@@ -25,7 +25,7 @@ Reliable is end to end, not only hop by hop: zenoh's reliability stops at each
 link (a link closed under load, or a transport re-opened, loses what was in
 flight, and zenoh says so itself), so reliable publishers are zenoh-ext
 `AdvancedPublisher`s that keep their last CACHE_SAMPLES samples and announce
-their sequence numbers (sporadic heartbeat), and every subscriber is an
+their sequence numbers (periodic heartbeat), and every subscriber is an
 `AdvancedSubscriber` that notices a gap and fetches the missing samples from
 that cache, delivering in order. What cannot be recovered is counted in
 `Subscription.missed`. Best-effort publishers stay plain (nothing to recover).
@@ -55,7 +55,7 @@ ENV_ENDPOINT = "PEOPLEFLOW_BUS"  # overrides the site's [bus] endpoint (tests, s
 # A reliable publisher's recovery cache: well over the --fast flow window (base.FLOW_WINDOW
 # messages in flight), and about 10 s of a 25 Hz live stream.
 CACHE_SAMPLES = 512
-HEARTBEAT_S = 0.1  # sporadic heartbeat: lets a subscriber notice a lost last sample
+HEARTBEAT_S = 0.1  # periodic heartbeat: a subscriber notices a lost last sample, and retries a failed recovery
 # A blocked reliable link is closed after this long (zenoh's default is 5 s, which a
 # loaded 2-core host can reach; the recovery cache covers a close, but not closing is better).
 BLOCK_BEFORE_CLOSE_US = 60_000_000
@@ -382,7 +382,7 @@ class Bus:
                 reliability=zenoh.Reliability.RELIABLE,
                 priority=zenoh.Priority.DATA,
                 cache=zext.CacheConfig(CACHE_SAMPLES),
-                sample_miss_detection=zext.MissDetectionConfig(sporadic_heartbeat=HEARTBEAT_S),
+                sample_miss_detection=zext.MissDetectionConfig(heartbeat=HEARTBEAT_S),
                 publisher_detection=True,
             )
         else:
