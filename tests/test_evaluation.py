@@ -102,3 +102,16 @@ def test_people_no_sensor_saw_are_dont_care(tmp_path):
     assert ev.clear_mot(t, h).mota == pytest.approx(0.5)
     assert ev.mark_visible(t) == 40
     assert ev.clear_mot(t, h).mota == pytest.approx(1.0)
+
+
+def test_bad_beams_value_is_reported_with_file_and_line(tmp_path):
+    truth = tmp_path / "truth.csv"
+    truth.write_text("t_ms,track_id,x_m,y_m,vx_mps,vy_mps,heading_rad,state,beams\n"
+                     "0,1,0.0,0,1,0,0,walk,12\n"
+                     "100,1,0.1,0,1,0,0,walk,lots\n"
+                     "200,1,0.2,0,1,0,0,walk,\n")
+    lines: list[str] = []
+    t = ev.read_tracks(truth, report=lines.append)
+    assert lines == [f"{truth}:3: beams: not a number: 'lots'"]
+    assert [o.beams for _, objs in sorted(t.items()) for o in objs] == [12, None, None], \
+        "the row is kept (its position is good), its beams unknown"

@@ -264,12 +264,7 @@ def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.Backg
         # (the rivals come refined from align; a refit here with the best pose's tuned trim
         # would drag a low-overlap true pose away again)
         for cand in [pose] + rivals:
-            try:
-                tr = temporal.foreground_offset(fa, foreground_points(oth, m_oth, cand, params), cell=params.cell_m,
-                                                max_offset_s=params.max_offset_s, levels=(60.0, 10.0, 1.0, 0.1))
-            except ValueError:
-                continue
-            score = tr.score if tr.cells >= 5 and tr.peak_ratio > 1.3 else 0.0
+            score = _people_agreement(fa, oth, m_oth, cand, params, min_peak_ratio=1.3)
             if cand is pose:
                 first = score
             if best is None or score > best[1]:
@@ -324,6 +319,18 @@ def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.Backg
     return pose, fit
 
 
+def _people_agreement(fa: temporal.Foreground, oth: SensorRecording, m_oth: bg.BackgroundModel, pose: Pose,
+                      params: CalibrationParams, min_peak_ratio: float = 0.0) -> float:
+    """How well both sensors see the same people at the same times when `oth` sits at
+    `pose` (the coarse correlation's score; 0 when there is too little to correlate)."""
+    try:
+        tr = temporal.foreground_offset(fa, foreground_points(oth, m_oth, pose, params), cell=params.cell_m,
+                                        max_offset_s=params.max_offset_s, levels=(60.0, 10.0, 1.0, 0.1))
+    except ValueError:
+        return 0.0
+    return tr.score if tr.cells >= 5 and tr.peak_ratio > min_peak_ratio else 0.0
+
+
 def _people_pick_local(pa: np.ndarray, pb: np.ndarray, pose: Pose, res: icp.AlignResult, warnings: list[str],
                        fa: temporal.Foreground, oth: SensorRecording, m_oth: bg.BackgroundModel,
                        m_ref: bg.BackgroundModel, params: CalibrationParams,
@@ -340,21 +347,11 @@ def _people_pick_local(pa: np.ndarray, pb: np.ndarray, pose: Pose, res: icp.Alig
             local.append(q)
     if not local:
         return pose, res, warnings
-
-    def score(p: Pose) -> float:
-        try:
-            tr = temporal.foreground_offset(fa, foreground_points(oth, m_oth, p, params), cell=params.cell_m,
-                                            max_offset_s=params.max_offset_s, levels=(60.0, 10.0, 1.0, 0.1))
-        except ValueError:
-            return 0.0
-        return tr.score if tr.cells >= 5 else 0.0
-
-    base = score(pose)
-    cands = sorted(((score(q), q) for q in local), key=lambda t: -t[0])
+    base = _people_agreement(fa, oth, m_oth, pose, params)
+    cands = sorted(((_people_agreement(fa, oth, m_oth, q, params), q) for q in local), key=lambda t: -t[0])
     if cands[0][0] > base + 0.05:
         res = icp.align(pa, pb, init=cands[0][1], search_near_init=False, ref_view=_views(m_ref),
-                        mov_view=icp.View(m_oth.angle_min, m_oth.angle_increment, m_oth.mean),
-                        seed=params.seed, tune=params.tune)
+                        mov_view=_views(m_oth), seed=params.seed, tune=params.tune)
         warnings = warnings + [f"ICP had another minimum {icp.pose_distance(res.pose, pose)[0] * 100:.0f} cm away; "
                                "the people's movement chose"]
         return res.pose, res, warnings

@@ -146,9 +146,9 @@ def read_tracks(path: str | Path, report=None) -> Frames:
         if any(v is None for v in vals):
             continue
         t, tid, x, y = vals
-        beams = d.get("beams", "").strip()
+        beams = _num(path, i, d, "beams", report) if d.get("beams", "").strip() else None
         frames[t].append(Obj(int(tid), x, y, d.get("state", "").strip(),
-                             beams=int(float(beams)) if beams.lstrip("-").replace(".", "", 1).isdigit() else None))
+                             beams=None if beams is None else int(beams)))
     return dict(frames)
 
 

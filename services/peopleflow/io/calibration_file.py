@@ -23,6 +23,7 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -194,3 +195,19 @@ def load_background(path: str | Path) -> tuple[BackgroundModel, dict[str, Any]]:
     except (OSError, KeyError, ValueError) as e:
         raise CalibrationFileError(f"{p}: not a background model file: {e}") from None
     return model, prov
+
+
+def load_backgrounds(calibration_path: str | Path, sensor_ids: Iterable[str],
+                     report: Callable[[str], None]) -> dict[str, BackgroundModel]:
+    """The background models saved beside a calibration file, for the sensors that have one;
+    a damaged model file is reported (one line naming it) and left out."""
+    folder = background_dir(calibration_path)
+    models: dict[str, BackgroundModel] = {}
+    for sid in sensor_ids:
+        f = folder / f"{sid}.npz"
+        if f.exists():
+            try:
+                models[sid], _ = load_background(f)
+            except CalibrationFileError as e:
+                report(str(e))
+    return models

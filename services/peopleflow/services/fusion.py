@@ -30,7 +30,7 @@ from .. import graph, messages
 from ..algorithms.detectors import make_detector
 from ..algorithms.fusion import FusedFrame, Fuser, inverse_pose
 from ..algorithms.pipeline import Params, SensorCal, SensorStage, people_of_frame
-from .base import ServiceContext
+from .base import ServiceContext, await_consumers
 
 TICK_S = 0.01  # live: how often held frames are re-checked against the max wait
 TRACKS_FRESH_NS = 300_000_000  # tracks older than this are not used for motion compensation
@@ -44,12 +44,7 @@ def load_calibration(ctx: ServiceContext) -> tuple[dict[str, SensorCal], dict[st
     path = site.calibration_file
     if path is None or not path.exists():
         return cal, backgrounds
-    from ..io.calibration_file import (
-        CalibrationFileError,
-        background_dir,
-        load_background,
-        read_calibration,
-    )
+    from ..io.calibration_file import CalibrationFileError, load_backgrounds, read_calibration
 
     try:
         c = read_calibration(path)
@@ -57,14 +52,8 @@ def load_calibration(ctx: ServiceContext) -> tuple[dict[str, SensorCal], dict[st
             cal[sid] = SensorCal(s.x, s.y, s.yaw, s.time_offset_ms)
     except CalibrationFileError as e:
         ctx.report(f"fusion: {e}; using the site file's poses")
-    folder = background_dir(path)
-    for s in site.sensors:
-        f = folder / f"{s.id}.npz"
-        if f.exists():
-            try:
-                backgrounds[s.id], _ = load_background(f)
-            except CalibrationFileError as e:
-                ctx.report(f"fusion: {e}; learning {s.id}'s background from its first scans")
+    backgrounds.update(load_backgrounds(path, [s.id for s in site.sensors], lambda line: ctx.report(
+        f"fusion: {line}; learning that sensor's background from its first scans")))
     return cal, backgrounds
 
 
@@ -130,18 +119,7 @@ async def main(ctx: ServiceContext) -> int:
 
     pumps = [asyncio.ensure_future(pump(w, s, sub)) for w, s, sub in subs]
     ctx.announce()
-    # --fast: nothing may be published before the consumers listen (the flow gate counts on
-    # their acks). Live, frames are processed from the first one: blocking here held the first
-    # ~0.5 s of frames back (a start-up latency spike) while the consumers' liveliness was polled.
-    consumers_up = ctx.bus.wait_for_services(graph.consumers(site, graph.DETECTIONS, ctx.options.graph), 60.0)
-    if ctx.options.fast:
-        missing = await consumers_up
-        if missing:
-            ctx.report(f"fusion: consumers not up after 60 s: {', '.join(sorted(missing))}; publishing anyway")
-    else:
-        waiter = asyncio.ensure_future(consumers_up)
-        waiter.add_done_callback(lambda f: f.cancelled() or not f.result() or ctx.report(
-            f"fusion: consumers not up after 60 s: {', '.join(sorted(f.result()))}"))
+    await await_consumers(ctx, graph.DETECTIONS)
 
     seq = 0
     fg_seq = {s.id: 0 for s in site.sensors}

@@ -173,16 +173,10 @@ async def main(ctx: ServiceContext) -> int:
     # the background models `peopleflow calibrate` saved: published for the other services
     models: dict[str, bg.BackgroundModel | None] = {}
     if site.calibration_file is not None and site.calibration_file.exists():
-        from ..io.calibration_file import CalibrationFileError, background_dir, load_background
+        from ..io.calibration_file import load_backgrounds
 
-        folder = background_dir(site.calibration_file)
-        for s in site.sensors:
-            f = folder / f"{s.id}.npz"
-            if f.exists():
-                try:
-                    models[s.id], _ = load_background(f)
-                except CalibrationFileError as e:
-                    ctx.report(f"timesync: {e}")
+        models.update(load_backgrounds(site.calibration_file, [s.id for s in site.sensors],
+                                       lambda line: ctx.report(f"timesync: {line}")))
     if refine and reference in sensors:
         for s in site.sensors[1:]:
             if s.id in sensors and not s.mobile:
