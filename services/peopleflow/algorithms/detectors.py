@@ -48,6 +48,15 @@ class Detector(Protocol):
     def detect(self, ranges: np.ndarray, angles: np.ndarray) -> Detection: ...
 
 
+def detect_many(detector: Detector, ranges: np.ndarray, angles: np.ndarray) -> list[Detection]:
+    """Each row of a (B, beams) stack of one sensor's scans, in order; a detector that can
+    do a whole stack at once (BackgroundDetector.detect_many) does, any other one scan by scan."""
+    many = getattr(detector, "detect_many", None)
+    if many is not None:
+        return many(ranges, angles)
+    return [detector.detect(r, angles) for r in ranges]
+
+
 @dataclass(frozen=True)
 class BackgroundParams:
     learn_scans: int = 100  # without a saved model: scans learnt before detecting
@@ -132,6 +141,15 @@ class BackgroundDetector:
             mask[beams] = True
             update(self.model, r, mask, rate=self.bg.update_rate)
         return Detection(pts, beams, np.ones(len(pts), dtype=np.float32), labels)
+
+    def detect_many(self, ranges: np.ndarray, angles: np.ndarray) -> list[Detection]:
+        r = np.asarray(ranges, dtype=np.float32)
+        if self.model is None or self._filling is not None or self.bg.update:
+            return [self.detect(row, angles) for row in r]  # the model changes from scan to scan
+        if len(self.model.mean) != r.shape[1]:
+            raise ValueError(f"scan has {r.shape[1]} beams, background model {len(self.model.mean)}")
+        return [Detection(pts, beams, np.ones(len(pts), dtype=np.float32), labels)
+                for pts, beams, labels in fg.foreground_many(r, angles, self.model.mean, self.model.std, self.params)]
 
 
 class SegmentDetector:

@@ -44,20 +44,6 @@ def threshold_mask(ranges: np.ndarray, mean: np.ndarray, std: np.ndarray, p: For
     return ok & (nearer | ~np.isfinite(m))
 
 
-def blob_labels(beams: np.ndarray, xy: np.ndarray, jump_m: float, max_gap_beams: int) -> np.ndarray:
-    """Label runs of points (sorted by beam): a new run where beams skip or points jump."""
-    n = len(beams)
-    if n == 0:
-        return np.zeros(0, dtype=np.int64)
-    brk = np.zeros(n, dtype=bool)
-    brk[0] = True
-    if n > 1:
-        gap = np.diff(beams) > (1 + max_gap_beams)
-        d = np.hypot(*np.diff(xy, axis=0).T)
-        brk[1:] = gap | (d > jump_m)
-    return np.cumsum(brk) - 1
-
-
 def keep_blobs(labels: np.ndarray, min_points: int) -> np.ndarray:
     """Mask of points whose blob holds at least min_points points."""
     if len(labels) == 0:
@@ -76,18 +62,49 @@ def foreground(
     ranges: np.ndarray, angles: np.ndarray, mean: np.ndarray, std: np.ndarray, p: ForegroundParams | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Foreground of a scan: (points (N, 2) sensor frame, beam indices (N,), blob label (N,))."""
+    return foreground_many(np.asarray(ranges)[None, :], angles, mean, std, p)[0]
+
+
+def foreground_many(
+    ranges: np.ndarray, angles: np.ndarray, mean: np.ndarray, std: np.ndarray, p: ForegroundParams | None = None
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """foreground() of each row of a (B, beams) stack of scans, in one pass over the stack.
+
+    The scans are laid end to end and a blob also breaks where one scan ends, so each
+    scan's result is what it alone would give (a --fast batch costs a few numpy calls,
+    not a few per scan).
+    """
     p = p or ForegroundParams()
-    mask = threshold_mask(ranges, mean, std, p)
-    beams = np.flatnonzero(mask)
-    xy = polar_to_xy(np.asarray(ranges)[beams], np.asarray(angles)[beams])
-    labels = blob_labels(beams, xy, p.jump_m, p.max_gap_beams)
+    r2 = np.asarray(ranges)
+    b, n = r2.shape
+    if np.size(mean) != n:
+        raise ValueError(f"scan has {n} beams but the background model {np.size(mean)}")
+    mask = threshold_mask(r2, np.broadcast_to(mean, r2.shape), np.broadcast_to(std, r2.shape), p)
+    flat = np.flatnonzero(mask)
+    scan, beams = np.divmod(flat, n)
+    a = np.asarray(angles, dtype=np.float64)[beams]
+    r = r2.ravel()[flat].astype(np.float64)
+    xy = np.column_stack([r * np.cos(a), r * np.sin(a)])
+    m = len(flat)
+    brk = np.ones(m, dtype=bool)
+    if m > 1:
+        jump = np.hypot(*np.diff(xy, axis=0).T) > p.jump_m
+        brk[1:] = (np.diff(flat) > (1 + p.max_gap_beams)) | jump | (scan[1:] != scan[:-1])
+    labels = np.cumsum(brk) - 1
     keep = keep_blobs(labels, p.min_points)
-    # renumber the kept blobs 0..K-1
-    kept_labels = labels[keep]
-    if len(kept_labels):
-        # labels come from a cumsum, so they are sorted: renumber by counting changes (np.unique sorts)
-        step = np.empty(len(kept_labels), dtype=np.int64)
-        step[0] = 0
-        np.not_equal(kept_labels[1:], kept_labels[:-1], out=step[1:])
-        kept_labels = np.cumsum(step)
-    return xy[keep], beams[keep].astype(np.int32), kept_labels.astype(np.int32)
+    xy, beams, scan, labels = xy[keep], beams[keep].astype(np.int32), scan[keep], labels[keep]
+    cuts = np.searchsorted(scan, np.arange(b + 1))
+    out = []
+    for i in range(b):
+        lo, hi = cuts[i], cuts[i + 1]
+        lab = labels[lo:hi]
+        if len(lab):
+            # kept blobs renumbered 0..K-1 within the scan (labels are sorted: count the changes)
+            step = np.empty(len(lab), dtype=np.int32)
+            step[0] = 0
+            np.not_equal(lab[1:], lab[:-1], out=step[1:])
+            lab = np.cumsum(step, dtype=np.int32)
+        else:
+            lab = np.zeros(0, dtype=np.int32)
+        out.append((xy[lo:hi], beams[lo:hi], lab))
+    return out

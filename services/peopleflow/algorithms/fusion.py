@@ -123,14 +123,21 @@ class FreeSpace:
 
     @classmethod
     def from_scan(cls, ranges: np.ndarray, angle_min: float, angle_increment: float, pose: tuple[float, float, float], bin_rad: float = math.radians(1.0), sensor: str = "") -> FreeSpace:
+        bins, inc = cls.bin_ranges(np.asarray(ranges)[None, :], angle_increment, bin_rad)
+        return cls(pose[0], pose[1], pose[2], angle_min, inc, bins[0], sensor)
+
+    @staticmethod
+    def bin_ranges(ranges: np.ndarray, angle_increment: float, bin_rad: float = math.radians(1.0)) -> tuple[np.ndarray, float]:
+        """(B, beams) scans -> (B, bins) nearest return per angular bin (inf: none), the bins' increment."""
         r = np.asarray(ranges, dtype=np.float32)
-        r = np.where(np.isfinite(r) & (r > 0), r, np.inf).astype(np.float32)
+        r = np.where(np.isfinite(r) & (r > 0), r, np.float32(np.inf))
         k = max(1, int(round(bin_rad / abs(angle_increment)))) if angle_increment else 1
-        n = (len(r) // k) * k
-        rb = r[:n].reshape(-1, k).min(axis=1) if n else r
-        if n < len(r):
-            rb = np.concatenate([rb, [r[n:].min()]])
-        return cls(pose[0], pose[1], pose[2], angle_min, angle_increment * k, rb.astype(np.float32), sensor)
+        b, m = r.shape
+        n = (m // k) * k
+        rb = r[:, :n].reshape(b, -1, k).min(axis=2) if n else r
+        if 0 < n < m:
+            rb = np.concatenate([rb, r[:, n:].min(axis=1, keepdims=True)], axis=1)
+        return rb.astype(np.float32), angle_increment * k
 
     def sees_through(self, xy: np.ndarray, margin_m: float = 0.3, max_range_m: float = 10.0) -> np.ndarray:
         """True where the scan's beams pass beyond the points (nothing there, nothing in front)."""

@@ -50,45 +50,8 @@ def mean_shift(
     tol = bandwidth * 1e-3 if tol is None else tol
     if n <= DENSE_MAX:
         return _mean_shift_dense(p, bandwidth, w, max_iter, tol)
-    tree = cKDTree(p)
-    pairs = tree.query_pairs(reach * bandwidth, output_type="ndarray")
-    # both directions plus each point with itself: (seed i, point j)
-    si = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])
-    pj = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
-    order = np.argsort(si, kind="stable")
-    si, pj = si[order], pj[order]
-    pw = w[pj]
-    px, py = p[pj, 0], p[pj, 1]
-    seeds = p.copy()
-    h2 = bandwidth * bandwidth
-    active = np.ones(n, dtype=bool)
-    counts = np.ones(n)
-    s, x, y, ww = si, px, py, pw
-    for _ in range(max_iter):
-        # keep only the pairs of seeds still moving: the work shrinks as seeds converge
-        sel = active[s]
-        if not sel.all():
-            s, x, y, ww = s[sel], x[sel], y[sel], ww[sel]
-        dx = x - seeds[s, 0]
-        dy = y - seeds[s, 1]
-        inside = (dx * dx + dy * dy) <= h2
-        wi = ww * inside
-        sw = np.bincount(s, wi, minlength=n)
-        mx = np.bincount(s, wi * x, minlength=n)
-        my = np.bincount(s, wi * y, minlength=n)
-        idx = np.flatnonzero(active & (sw > 0))
-        new = np.column_stack([mx[idx] / sw[idx], my[idx] / sw[idx]])
-        shift = np.hypot(*(new - seeds[idx]).T)
-        seeds[idx] = new
-        counts[idx] = np.bincount(s, inside.astype(np.float64), minlength=n)[idx]
-        done = idx[shift < tol]
-        active[done] = False
-        active[sw <= 0] = False
-        if not active.any():
-            break
-    centres = _merge_modes(seeds, counts, bandwidth)
-    labels = cKDTree(centres).query(p)[1]
-    return labels.astype(np.int64), centres
+    labels, centres, _ = mean_shift_groups(p, None, bandwidth, w, max_iter=max_iter, tol=tol, reach=reach)
+    return labels, centres
 
 
 DENSE_MAX = 256  # up to this many points the dense path is faster (bench_meanshift.py)
@@ -211,24 +174,109 @@ def _merge_modes_small(modes: np.ndarray, counts: np.ndarray, bandwidth: float) 
     return np.array(kept, dtype=np.float64)
 
 
-def _merge_modes(modes: np.ndarray, counts: np.ndarray, bandwidth: float) -> np.ndarray:
-    """Keep the densest modes; drop any mode within the bandwidth of a kept one (as sklearn)."""
-    # seeds that met at one mode agree to within tol: collapse them first
-    key = np.round(modes / (bandwidth * 1e-2)).astype(np.int64)
-    _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    uniq = modes[first]
-    ucount = np.zeros(len(uniq))
-    np.maximum.at(ucount, inv.ravel(), counts)
-    order = np.lexsort((uniq[:, 1], uniq[:, 0], -ucount))
-    uniq = uniq[order]
+def _merge_modes(modes: np.ndarray, counts: np.ndarray, groups: np.ndarray, bandwidth: float, far: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per group, keep the densest modes; drop any mode within the bandwidth of a kept one (as sklearn)."""
+    # seeds that met at one mode agree to within tol: collapse them first (densest kept)
+    k = np.round(modes / (bandwidth * 1e-2)).astype(np.int64)
+    o = np.lexsort((-counts, k[:, 1], k[:, 0], groups))
+    ko, go = k[o], groups[o]
+    first = np.ones(len(o), dtype=bool)
+    first[1:] = (go[1:] != go[:-1]) | (ko[1:, 0] != ko[:-1, 0]) | (ko[1:, 1] != ko[:-1, 1])
+    sel = o[first]  # per spot: its densest seed (the first of the spot in this order)
+    uniq, ugroup, ucount = modes[sel], groups[sel], counts[sel]
+    order = np.lexsort((uniq[:, 1], uniq[:, 0], -ucount, ugroup))  # per group: densest, then x, y
+    uniq, ugroup = uniq[order], ugroup[order]
     if len(uniq) == 1:
-        return uniq
-    tree = cKDTree(uniq)
-    neigh = tree.query_ball_point(uniq, bandwidth)
+        return uniq, ugroup
+    uq = np.column_stack([uniq, ugroup * far])
+    neigh = cKDTree(uq).query_ball_point(uq, bandwidth)
     keep = np.ones(len(uniq), dtype=bool)
     for i in range(len(uniq)):
         if keep[i]:
             for j in neigh[i]:
                 if j > i:
                     keep[j] = False
-    return uniq[keep]
+    return uniq[keep], ugroup[keep]
+
+
+def mean_shift_groups(
+    points: np.ndarray,
+    groups: np.ndarray | None,
+    bandwidth: float,
+    weights: np.ndarray | None = None,
+    *,
+    max_iter: int = 50,
+    tol: float | None = None,
+    reach: float = 2.5,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cluster many independent point sets in one call: (labels (N,), centres (K, 2), group of each centre (K,)).
+
+    groups: (N,) ints; points of different groups never interact, so one call clusters
+    the frames of a --fast batch each as if alone (and a frame's result does not depend
+    on which frames shared its call). The candidate pairs come from one k-d tree over
+    (x, y, group * far): the third axis only keeps groups apart, every mean is computed
+    from the points' own coordinates. Seeds that land on the same spot (within tol) move
+    together from then on, so all but one of them stop: a leg's seeds collapse within a
+    few iterations and the work shrinks with them.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    n = len(p)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
+    if bandwidth <= 0:
+        raise ValueError("bandwidth must be positive")
+    g = np.zeros(n, dtype=np.int64) if groups is None else np.asarray(groups, dtype=np.int64).reshape(n)
+    w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64)
+    tol = bandwidth * 1e-3 if tol is None else tol
+    far = 10.0 * (float(np.ptp(p, axis=0).max()) + reach * bandwidth) + 1.0
+    q = np.column_stack([p, g * far])
+    pairs = cKDTree(q).query_pairs(reach * bandwidth, output_type="ndarray")
+    # both directions plus each point with itself: (seed i, point j), by seed then point so
+    # that every seed sums its points in the same order whatever else is in the call
+    si = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])
+    pj = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
+    order = np.argsort(si * n + pj)
+    s, pj = si[order], pj[order]
+    x, y, ww = p[pj, 0], p[pj, 1], w[pj]
+    seeds = p.copy()
+    h2, tol2 = bandwidth * bandwidth, tol * tol
+    active = np.ones(n, dtype=bool)  # still moving
+    alive = np.ones(n, dtype=bool)  # not a duplicate of another seed
+    counts = np.ones(n)
+    for _ in range(max_iter):
+        # keep only the pairs of seeds still moving
+        sel = active[s]
+        if not sel.all():
+            s, x, y, ww = s[sel], x[sel], y[sel], ww[sel]
+        dx = x - seeds[s, 0]
+        dy = y - seeds[s, 1]
+        inside = (dx * dx + dy * dy) <= h2
+        wi = ww * inside
+        sw = np.bincount(s, wi, minlength=n)
+        mx = np.bincount(s, wi * x, minlength=n)
+        my = np.bincount(s, wi * y, minlength=n)
+        idx = np.flatnonzero(active & (sw > 0))
+        nx, ny = mx[idx] / sw[idx], my[idx] / sw[idx]
+        shift2 = (nx - seeds[idx, 0]) ** 2 + (ny - seeds[idx, 1]) ** 2
+        seeds[idx, 0], seeds[idx, 1] = nx, ny
+        counts[idx] = np.bincount(s, inside, minlength=n)[idx]
+        active[idx[shift2 < tol2]] = False
+        active[sw <= 0] = False
+        moving = np.flatnonzero(active)
+        if len(moving) == 0:
+            break
+        # seeds on the same spot: the first (lowest index) goes on for all of them
+        kx = np.round(seeds[moving, 0] / tol).astype(np.int64)
+        ky = np.round(seeds[moving, 1] / tol).astype(np.int64)
+        o = np.lexsort((moving, ky, kx, g[moving]))
+        km, kx, ky = g[moving][o], kx[o], ky[o]
+        dup = (km[1:] == km[:-1]) & (kx[1:] == kx[:-1]) & (ky[1:] == ky[:-1])
+        if dup.any():
+            gone = moving[o][1:][dup]
+            active[gone] = False
+            alive[gone] = False
+    keep = np.flatnonzero(alive)
+    centres, cgroup = _merge_modes(seeds[keep], counts[keep], g[keep], bandwidth, far)
+    cq = np.column_stack([centres, cgroup * far])
+    labels = cKDTree(cq).query(q)[1] if len(centres) > 1 else np.zeros(n, dtype=np.int64)
+    return labels.astype(np.int64), centres, cgroup

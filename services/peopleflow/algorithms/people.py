@@ -15,11 +15,12 @@ only the rest are grouped by mean shift.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .meanshift import mean_shift
+from .meanshift import mean_shift, mean_shift_groups
 
 
 @dataclass(frozen=True)
@@ -59,31 +60,47 @@ def cluster_legs(
     sensor_names: tuple[str, ...] = (), p: ClusterParams | None = None,
 ) -> list[Leg]:
     """Level 1: leg clusters of the fused points (site frame)."""
+    return cluster_legs_frames([points], [scores], [sensor_of], [sensor_names], p)[0]
+
+
+def cluster_legs_frames(
+    points: Sequence[np.ndarray], scores: Sequence[np.ndarray | None], sensor_of: Sequence[np.ndarray | None],
+    sensor_names: Sequence[tuple[str, ...]], p: ClusterParams | None = None,
+) -> list[list[Leg]]:
+    """Level 1 for many frames in one mean shift (each frame clustered as if alone)."""
     p = p or ClusterParams()
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    if len(pts) == 0:
-        return []
-    sc = np.ones(len(pts)) if scores is None else np.asarray(scores, dtype=np.float64)
-    labels, _ = mean_shift(pts, p.leg_bandwidth_m)
-    k = int(labels.max()) + 1
+    pts = [np.asarray(a, dtype=np.float64).reshape(-1, 2) for a in points]
+    out: list[list[Leg]] = [[] for _ in pts]
+    sizes = np.array([len(a) for a in pts])
+    if not sizes.sum():
+        return out
+    frame = np.repeat(np.arange(len(pts)), sizes)
+    xy = np.concatenate(pts)
+    sc = np.concatenate([np.ones(len(a)) if s is None else np.asarray(s, dtype=np.float64) for a, s in zip(pts, scores, strict=True)])
+    labels, _, cframe = mean_shift_groups(xy, frame, p.leg_bandwidth_m)
+    k = len(cframe)
     n = np.bincount(labels, minlength=k)
-    cx = np.bincount(labels, pts[:, 0], minlength=k)
-    cy = np.bincount(labels, pts[:, 1], minlength=k)
+    cx = np.bincount(labels, xy[:, 0], minlength=k)
+    cy = np.bincount(labels, xy[:, 1], minlength=k)
     ss = np.bincount(labels, sc, minlength=k)
-    keep = np.flatnonzero(n >= p.min_leg_points)
-    # which sensors saw each leg: one bincount per sensor, not np.unique per leg
+    # which sensors saw each leg: one bincount per sensor name, not np.unique per leg
+    names: dict[str, int] = {}
+    so = np.full(len(xy), -1, dtype=np.int64)
+    at = 0
+    for a, sof, sn in zip(pts, sensor_of, sensor_names, strict=True):
+        if sof is not None and len(sn):
+            ids = np.array([names.setdefault(nm, len(names)) for nm in sn], dtype=np.int64)
+            so[at:at + len(a)] = ids[np.asarray(sof, dtype=np.int64)]
+        at += len(a)
     seen: list[list[str]] = [[] for _ in range(k)]
-    if sensor_of is not None and sensor_names:
-        so = np.asarray(sensor_of)
-        for j, name in enumerate(sensor_names):
-            for i in np.flatnonzero(np.bincount(labels[so == j], minlength=k)).tolist():
-                seen[i].append(name)
-    nl, xl, yl, sl = n.tolist(), cx.tolist(), cy.tolist(), ss.tolist()
-    legs = []
-    for i in keep.tolist():
+    for name, j in names.items():
+        for i in np.flatnonzero(np.bincount(labels[so == j], minlength=k)).tolist():
+            seen[i].append(name)
+    nl, xl, yl, sl, fl = n.tolist(), cx.tolist(), cy.tolist(), ss.tolist(), cframe.tolist()
+    for i in np.flatnonzero(n >= p.min_leg_points).tolist():
         m = nl[i]
-        legs.append(Leg(xl[i] / m, yl[i] / m, int(m), sl[i] / m, frozenset(seen[i])))
-    return legs
+        out[fl[i]].append(Leg(xl[i] / m, yl[i] / m, int(m), sl[i] / m, frozenset(seen[i])))
+    return out
 
 
 def _split_group(idx: list[int], xy: np.ndarray, max_d: float) -> list[list[int]]:
@@ -197,20 +214,36 @@ def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarr
     rest = np.flatnonzero(free)
     if len(rest):
         labels, _ = mean_shift(xy[rest], p.person_bandwidth_m)
-        groups: dict[int, list[int]] = {}
-        for i, lab in zip(rest.tolist(), labels.tolist(), strict=True):
-            groups.setdefault(lab, []).append(i)
-        for lab in sorted(groups):
-            members = groups[lab]
-            for grp in _split_group(members, xy, p.max_leg_distance_m):
-                people.append(_person(legs, grp, p))
+        people.extend(_people_of_modes(legs, rest.tolist(), labels.tolist(), xy, p))
     return people
 
 
-def detect_people(
-    points: np.ndarray, scores: np.ndarray | None = None, sensor_of: np.ndarray | None = None,
-    sensor_names: tuple[str, ...] = (), p: ClusterParams | None = None,
-) -> list[Person]:
-    """Both levels: fused points to people."""
+def group_legs_frames(legs: Sequence[list[Leg]], p: ClusterParams | None = None) -> list[list[Person]]:
+    """Level 2 (no priors) for many frames in one mean shift (each frame grouped as if alone)."""
     p = p or ClusterParams()
-    return group_legs(cluster_legs(points, scores, sensor_of, sensor_names, p), p)
+    out: list[list[Person]] = [[] for _ in legs]
+    sizes = [len(lg) for lg in legs]
+    if not sum(sizes):
+        return out
+    xy = np.array([[lg.x, lg.y] for frame in legs for lg in frame])
+    labels, _, _ = mean_shift_groups(xy, np.repeat(np.arange(len(legs)), sizes), p.person_bandwidth_m)
+    at = 0
+    lab = labels.tolist()
+    for f, frame in enumerate(legs):
+        m = len(frame)
+        if m:
+            out[f] = _people_of_modes(frame, list(range(m)), lab[at:at + m], xy[at:at + m], p)
+        at += m
+    return out
+
+
+def _people_of_modes(legs: list[Leg], members: list[int], labels: list[int], xy: np.ndarray, p: ClusterParams) -> list[Person]:
+    """The restricted part of level 2: each mode's legs split into people of one or two legs."""
+    groups: dict[int, list[int]] = {}
+    for i, lab in zip(members, labels, strict=True):
+        groups.setdefault(lab, []).append(i)
+    people = []
+    for lab in sorted(groups):
+        for grp in _split_group(groups[lab], xy, p.max_leg_distance_m):
+            people.append(_person(legs, grp, p))
+    return people

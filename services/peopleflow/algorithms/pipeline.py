@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from .detectors import Detection, Detector, make_detector
+from .detectors import Detection, Detector, detect_many, make_detector
 from .events import Event, EventDetector, EventParams
 from .fusion import (
     FreeSpace,
@@ -37,7 +37,7 @@ from .fusion import (
     visible,
 )
 from .params import from_dict
-from .people import ClusterParams, Person, cluster_legs, group_legs
+from .people import ClusterParams, Person, cluster_legs_frames, group_legs_frames
 from .tracker import Tracker, TrackerParams, TrackOut
 
 
@@ -102,20 +102,34 @@ class SensorStage:
         base = self.odom.at(t_ref_ns)
         return None if base is None else compose(base, mount)
 
-    def process(self, stamp_ns: int, ranges: np.ndarray, angle_min: float, angle_increment: float, seq: int) -> tuple[SensorPoints | None, Detection]:
-        det = self.detector.detect(ranges, self.angles(angle_min, angle_increment, len(ranges)))
-        t = self.t_ref(stamp_ns)
-        pose = self.pose_at(t)
-        if pose is None:  # a mobile sensor before its first odometry: nowhere to put the points
-            return SensorPoints(self.id, t, seq, np.zeros((0, 2)), np.zeros(0, np.float32)), det
-        pts = apply_pose(det.points, *pose) if len(det) else np.zeros((0, 2))
-        free = FreeSpace.from_scan(ranges, angle_min, angle_increment, pose, sensor=self.id) if det.ready else None
-        return SensorPoints(self.id, t, seq, pts, det.scores, free), det
+    def process(self, stamp_ns: int, ranges: np.ndarray, angle_min: float, angle_increment: float, seq: int) -> tuple[SensorPoints, Detection]:
+        return self.process_many([stamp_ns], np.asarray(ranges)[None, :], angle_min, angle_increment, [seq])[0]
+
+    def process_many(self, stamps_ns: list[int], ranges: np.ndarray, angle_min: float, angle_increment: float,
+                     seqs: list[int]) -> list[tuple[SensorPoints, Detection]]:
+        """A (B, beams) stack of this sensor's scans (one geometry) -> per scan its points in the
+        site frame and its detection; --fast hands over a whole batch at once."""
+        angles = self.angles(angle_min, angle_increment, ranges.shape[1])
+        dets = detect_many(self.detector, ranges, angles)
+        bins, bin_inc = FreeSpace.bin_ranges(ranges, angle_increment)
+        out = []
+        for i, det in enumerate(dets):
+            t = self.t_ref(stamps_ns[i])
+            pose = self.pose_at(t)
+            if pose is None:  # a mobile sensor before its first odometry: nowhere to put the points
+                out.append((SensorPoints(self.id, t, seqs[i], np.zeros((0, 2)), np.zeros(0, np.float32)), det))
+                continue
+            pts = apply_pose(det.points, *pose) if len(det) else np.zeros((0, 2))
+            free = FreeSpace(pose[0], pose[1], pose[2], angle_min, bin_inc, bins[i], self.id) if det.ready else None
+            out.append((SensorPoints(self.id, t, seqs[i], pts, det.scores, free), det))
+        return out
 
 
-def people_of_frame(frame: FusedFrame, cp: ClusterParams) -> list[Person]:
-    legs = cluster_legs(frame.points, frame.scores, frame.sensor_of, frame.sensors, cp)
-    return group_legs(legs, cp)
+def people_of_frames(frames: list[FusedFrame], cp: ClusterParams) -> list[list[Person]]:
+    """Both clustering levels, for a batch of frames at once (each frame as if alone)."""
+    legs = cluster_legs_frames([f.points for f in frames], [f.scores for f in frames],
+                               [f.sensor_of for f in frames], [f.sensors for f in frames], cp)
+    return group_legs_frames(legs, cp)
 
 
 @dataclass
@@ -199,8 +213,7 @@ class Chain:
         return (np.array([[t.x, t.y] for t in self._last]), np.array([[t.vx, t.vy] for t in self._last]))
 
     def _run(self, frames: list[FusedFrame]) -> None:
-        for fr in frames:
-            people = people_of_frame(fr, self.p.clustering)
+        for fr, people in zip(frames, people_of_frames(frames, self.p.clustering), strict=True):
             t_ms = fr.t_ns / 1_000_000
             ref_pose = self.stages[self.reference].pose_at(fr.t_ns) if self.stages[self.reference].mobile else None
             for d in people:

@@ -27,12 +27,13 @@ from typing import Any
 import numpy as np
 
 from .. import graph, messages
-from ..algorithms.detectors import make_detector
-from ..algorithms.fusion import FusedFrame, Fuser, inverse_pose
-from ..algorithms.pipeline import Params, SensorCal, SensorStage, people_of_frame
+from ..algorithms.detectors import Detection, make_detector
+from ..algorithms.fusion import FusedFrame, Fuser, SensorPoints, inverse_pose
+from ..algorithms.pipeline import Params, SensorCal, SensorStage, people_of_frames
 from .base import ServiceContext, await_consumers
 
 TICK_S = 0.01  # live: how often held frames are re-checked against the max wait
+CLUSTER_BATCH = 64  # frames clustered in one mean shift call (--fast; beyond this, no gain: bench)
 TRACKS_FRESH_NS = 300_000_000  # tracks older than this are not used for motion compensation
 
 
@@ -91,6 +92,50 @@ def detections_message(seq: int, fr: FusedFrame, people: list, ref_pose: tuple[f
     return messages.make("detections", "fusion", seq, fr.t_ns, **fields)
 
 
+def process_scans(stage: SensorStage, msgs: list[dict], ctx: ServiceContext) -> list[tuple[SensorPoints, Detection, dict]]:
+    """One sensor's scan messages, in order: runs of one geometry go through the detector as
+    one stack (a replay's scans all share one); a bad scan is reported and left out."""
+    out: list[tuple[SensorPoints, Detection, dict]] = []
+    run: list[tuple[dict, np.ndarray]] = []
+
+    def bad(msg: dict, e: Exception) -> None:
+        ctx.count("bad")
+        ctx.report(f"fusion: {stage.id} scan {msg.get('seq')}: {e}")
+
+    def flush() -> None:
+        if not run:
+            return
+        first = run[0][0]
+        try:
+            done = stage.process_many([int(m["stamp_ns"]) for m, _ in run], np.stack([r for _, r in run]),
+                                      float(first["angle_min"]), float(first["angle_increment"]), [int(m["seq"]) for m, _ in run])
+            out.extend((sp, det, m) for (sp, det), (m, _) in zip(done, run, strict=True))
+        except (KeyError, TypeError, ValueError):
+            for m, r in run:  # find the bad one(s): scan by scan
+                try:
+                    sp, det = stage.process(int(m["stamp_ns"]), r, float(m["angle_min"]), float(m["angle_increment"]), int(m["seq"]))
+                    out.append((sp, det, m))
+                except (KeyError, TypeError, ValueError) as e:
+                    bad(m, e)
+        run.clear()
+
+    geometry = None
+    for msg in msgs:
+        try:
+            ranges = messages.f32_array(msg["ranges"])
+            g = (float(msg["angle_min"]), float(msg["angle_increment"]), len(ranges))
+            int(msg["stamp_ns"]), int(msg["seq"])
+        except (KeyError, TypeError, ValueError) as e:
+            bad(msg, e)
+            continue
+        if g != geometry:
+            flush()
+            geometry = g
+        run.append((msg, ranges))
+    flush()
+    return out
+
+
 async def main(ctx: ServiceContext) -> int:
     site = ctx.site
     params = Params.from_site(site)
@@ -131,15 +176,16 @@ async def main(ctx: ServiceContext) -> int:
 
     async def emit(frames: list[FusedFrame]) -> None:
         nonlocal seq
-        for fr in frames:
-            people = people_of_frame(fr, params.clustering)
-            st = stages[ref]
-            ref_pose = st.pose_at(fr.t_ns) if st.mobile else None
-            await gate.room(seq)
-            det_pub.put_bytes(messages.encode(detections_message(seq, fr, people, ref_pose), check=False))
-            seq += 1
-            for sid, a in fr.acks.items():
-                ctx.consumed(graph.scan_stream(sid), a)
+        for at in range(0, len(frames), CLUSTER_BATCH):
+            chunk = frames[at:at + CLUSTER_BATCH]
+            for fr, people in zip(chunk, people_of_frames(chunk, params.clustering), strict=True):
+                st = stages[ref]
+                ref_pose = st.pose_at(fr.t_ns) if st.mobile else None
+                await gate.room(seq)
+                det_pub.put_bytes(messages.encode(detections_message(seq, fr, people, ref_pose), check=False))
+                seq += 1
+                for sid, a in fr.acks.items():
+                    ctx.consumed(graph.scan_stream(sid), a)
         ctx.counters["frames"] = seq
 
     def motion_for_poll() -> tuple[np.ndarray, np.ndarray] | None:
@@ -167,36 +213,29 @@ async def main(ctx: ServiceContext) -> int:
                 get.cancel()
                 break
             what, sensor, batch = get.result()
+            decoded = []
             for _key, payload in batch:
                 try:
-                    msg = messages.decode(payload, check=False)
+                    decoded.append(messages.decode(payload, check=False))
                 except messages.MessageError as e:
                     ctx.count("bad")
                     ctx.report(f"fusion: bad message on {_key}: {e}")
-                    continue
-                if what == "scan":
-                    try:
-                        ranges = messages.f32_array(msg["ranges"])
-                        st = stages[sensor]
-                        sp, det = st.process(int(msg["stamp_ns"]), ranges, float(msg["angle_min"]),
-                                             float(msg["angle_increment"]), int(msg["seq"]))
-                    except (KeyError, TypeError, ValueError) as e:
-                        ctx.count("bad")
-                        ctx.report(f"fusion: {sensor} scan {msg.get('seq')}: {e}")
-                        continue
+            if what == "scan":
+                for sp, det, msg in process_scans(stages[sensor], decoded, ctx):
                     fg = messages.make(
                         "foreground", "fusion", fg_seq[sensor], int(msg["stamp_ns"]), sensor=sensor,
-                        scan_seq=int(msg["seq"]), detector=st.detector.name,
+                        scan_seq=int(msg["seq"]), detector=stages[sensor].detector.name,
                         points=messages.points_bytes(det.points), beams=messages.i32_bytes(det.beams),
                         scores=messages.f32_bytes(det.scores),
                     )
                     fg_seq[sensor] += 1
                     fg_pub[sensor].put_bytes(messages.encode(fg, check=False))
-                    if sp is not None:
-                        fuser.add(sp, wall())
+                    fuser.add(sp, wall())
                     last_scan_seq[sensor] = int(msg["seq"])
                     ctx.count("scans")
-                elif what == "odom":
+                decoded = []
+            for msg in decoded:
+                if what == "odom":
                     st = stages[sensor]
                     if st.odom is not None:
                         st.odom.add(st.t_ref(int(msg["stamp_ns"])), float(msg["x"]), float(msg["y"]), float(msg["yaw"]))
