@@ -27,6 +27,7 @@ never waited for: a dead sensor degrades coverage, never the pipeline.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections import deque
 from collections.abc import Iterable
@@ -205,7 +206,9 @@ class Fuser:
         self.p = params or FusionParams()
         self.reference = reference
         self.sensors: tuple[str, ...] = tuple(dict.fromkeys([reference, *sensors]))
-        self.scans: dict[str, deque[SensorPoints]] = {s: deque() for s in self.sensors}
+        # per sensor, its scans in time order and their times (for bisect)
+        self.scans: dict[str, list[SensorPoints]] = {s: [] for s in self.sensors}
+        self.times: dict[str, list[int]] = {s: [] for s in self.sensors}
         self.watermark: dict[str, int] = {s: -(1 << 62) for s in self.sensors}
         self.last_wall: dict[str, float | None] = {s: None for s in self.sensors}
         self.ended: set[str] = set()
@@ -226,24 +229,25 @@ class Fuser:
         """A sensor's scan (after detection and transformation)."""
         if sp.sensor not in self.scans:
             self.sensors = (*self.sensors, sp.sensor)
-            self.scans[sp.sensor] = deque()
+            self.scans[sp.sensor] = []
+            self.times[sp.sensor] = []
             self.watermark[sp.sensor] = -(1 << 62)
             self.last_wall[sp.sensor] = None
-        q = self.scans[sp.sensor]
+        q, ts = self.scans[sp.sensor], self.times[sp.sensor]
         if sp.t_ns < self.emitted_t - self.p.window_ms * 1e6:
             self.dropped_late += 1
-        # keep each sensor's history in time order even if a scan arrives late
-        if q and sp.t_ns < q[-1].t_ns:
-            items = sorted([*q, sp], key=lambda s: s.t_ns)
-            q.clear()
-            q.extend(items)
+        if ts and sp.t_ns < ts[-1]:  # late: keep the history in time order
+            i = bisect.bisect_right(ts, sp.t_ns)
+            q.insert(i, sp)
+            ts.insert(i, sp.t_ns)
         else:
-            if q:
-                dt = sp.t_ns - q[-1].t_ns
+            if ts:
+                dt = sp.t_ns - ts[-1]
                 if 0 < dt < 1_000_000_000:  # a gap of a second is an outage, not the period
                     old = self.period_ns.get(sp.sensor)
                     self.period_ns[sp.sensor] = dt if old is None else old + 0.1 * (dt - old)
             q.append(sp)
+            ts.append(sp.t_ns)
         self.watermark[sp.sensor] = max(self.watermark[sp.sensor], sp.t_ns)
         self.last_wall[sp.sensor] = wall
         if sp.sensor == self.reference:
@@ -291,24 +295,22 @@ class Fuser:
         acks: dict[str, int] = {}
         free: list[FreeSpace] = []
         for k, s in enumerate(self.sensors):
-            q = self.scans[s]
+            q, ts = self.scans[s], self.times[s]
             win = self.window_ns(s, live)
+            i = bisect.bisect_right(ts, pf.t_ns)  # q[:i] are at or before the frame
+            if i:
+                acks[s] = q[i - 1].seq
             best = None
-            ref_hit = None
-            # newest first, stopping once past the window and the ack: the queue holds keep_ms
-            # of history (~50 scans) and a scan's seq grows with its time
-            for sp in reversed(q):
-                if sp.t_ns <= pf.t_ns and s not in acks:
-                    acks[s] = sp.seq
-                d = abs(sp.t_ns - pf.t_ns)
-                if d <= win and (best is None or d <= abs(best.t_ns - pf.t_ns)):  # ties: the older
-                    best = sp
-                if s == self.reference and sp.t_ns == pf.t_ns and sp.seq == pf.seq:
-                    ref_hit = sp
-                if sp.t_ns < pf.t_ns - win and s in acks:
-                    break
-            if ref_hit is not None:
-                best = ref_hit
+            if s == self.reference:  # the frame's own scan
+                j = i - 1
+                while j >= 0 and ts[j] == pf.t_ns and best is None:
+                    best = q[j] if q[j].seq == pf.seq else None
+                    j -= 1
+            if best is None:
+                # the nearest in time within the window; a tie goes to the older
+                before = q[i - 1] if i and pf.t_ns - ts[i - 1] <= win else None
+                after = q[i] if i < len(q) and ts[i] - pf.t_ns <= win else None
+                best = before if after is None or (before is not None and pf.t_ns - before.t_ns <= after.t_ns - pf.t_ns) else after
             if best is None:
                 continue
             used[s] = best.seq
@@ -332,9 +334,11 @@ class Fuser:
         # keep what a pending frame may still need, and keep_ms of history at least
         horizon = self.pending[0].t_ns if self.pending else self.emitted_t
         cut = horizon - max(self.p.window_ms, self.p.keep_ms) * 1e6
-        for q in self.scans.values():
-            while len(q) > 1 and q[0].t_ns < cut:
-                q.popleft()
+        for s, ts in self.times.items():
+            k = min(bisect.bisect_left(ts, cut), len(ts) - 1)
+            if k > 0:
+                del ts[:k]
+                del self.scans[s][:k]
 
 
 def compensate(points: np.ndarray, dt_s: float, track_xy: np.ndarray, track_v: np.ndarray, radius: float) -> np.ndarray:
