@@ -141,20 +141,26 @@ class FreeSpace:
         return rb.astype(np.float32), angle_increment * k
 
     def sees_through(self, xy: np.ndarray, margin_m: float = 0.3, max_range_m: float = 10.0) -> np.ndarray:
-        """True where the scan's beams pass beyond the points (nothing there, nothing in front)."""
-        loc = inverse_pose(xy, self.x, self.y, self.yaw)
-        r = np.hypot(loc[:, 0], loc[:, 1])
-        a = np.arctan2(loc[:, 1], loc[:, 0])
-        i = np.floor((a - self.angle_min) / self.angle_increment).astype(np.int64)
-        inside = (i >= 0) & (i < len(self.ranges)) & (r <= max_range_m)
-        out = np.zeros(len(xy), dtype=bool)
-        if inside.any():
-            ii = i[inside]
-            lo = np.clip(ii - 1, 0, len(self.ranges) - 1)
-            hi = np.clip(ii + 1, 0, len(self.ranges) - 1)
-            beyond = np.minimum(np.minimum(self.ranges[lo], self.ranges[ii]), self.ranges[hi])
-            out[inside] = beyond > r[inside] + margin_m
-        return out
+        """True where the scan's beams pass beyond the points (nothing there, nothing in front).
+
+        Plain Python: the tracker asks about its few unseen tracks each frame, too few
+        points for numpy's per-call cost to pay off."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        rg = self.ranges
+        n = len(rg)
+        out = []
+        for px, py in np.asarray(xy, dtype=np.float64).reshape(-1, 2).tolist():
+            dx, dy = px - self.x, py - self.y
+            lx, ly = c * dx + s * dy, -s * dx + c * dy
+            r = math.hypot(lx, ly)
+            f = (math.atan2(ly, lx) - self.angle_min) / self.angle_increment
+            if not (r <= max_range_m and 0 <= f < n):
+                out.append(False)
+                continue
+            i = int(f)
+            beyond = min(rg[max(i - 1, 0)], rg[i], rg[min(i + 1, n - 1)])
+            out.append(bool(beyond > r + margin_m))
+        return np.array(out, dtype=bool)
 
 
 def visible(free: list[FreeSpace], xy: np.ndarray, margin_m: float = 0.3, max_range_m: float = 10.0) -> np.ndarray:

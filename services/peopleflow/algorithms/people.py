@@ -153,11 +153,13 @@ def _split_group(idx: list[int], xy: np.ndarray, max_d: float) -> list[list[int]
 
 def _person(legs: list[Leg], members: list[int], p: ClusterParams, prior: int = -1) -> Person:
     ls = [legs[i] for i in members]
+    if len(ls) == 1:
+        a = ls[0]
+        return Person(float(a.x), float(a.y), float(p.one_leg_score * a.score), [(a.x, a.y)], a.sensors, prior)
     m = len(ls)
     x = sum(lg.x for lg in ls) / m
     y = sum(lg.y for lg in ls) / m
-    base = p.two_leg_score if m >= 2 else p.one_leg_score
-    score = base * (sum(lg.score for lg in ls) / m)
+    score = p.two_leg_score * (sum(lg.score for lg in ls) / m)
     sensors = frozenset().union(*[lg.sensors for lg in ls])
     return Person(float(x), float(y), float(score), [(lg.x, lg.y) for lg in ls], sensors, prior)
 
@@ -175,13 +177,12 @@ def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarr
     p = p or ClusterParams()
     if not legs:
         return []
-    xy = np.array([[lg.x, lg.y] for lg in legs])
+    xyl = [(lg.x, lg.y) for lg in legs]
     people: list[Person] = []
-    free = np.ones(len(legs), dtype=bool)
+    free = [True] * len(legs)
     if priors is not None and len(priors):
-        pr = np.asarray(priors, dtype=np.float64).reshape(-1, 2)
         # plain Python: a frame has ~10 legs and ~10 priors, too few for numpy to pay off
-        xyl, prl = xy.tolist(), pr.tolist()
+        prl = np.asarray(priors, dtype=np.float64).reshape(-1, 2).tolist()
         d1 = [[math.hypot(x - px, y - py) for px, py in prl] for x, y in xyl]  # (L, K)
         # a leg may only go to a prior about as near as its nearest one: the middle one of
         # three people abreast must not take a leg of each neighbour as its "pair"
@@ -209,12 +210,14 @@ def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarr
             if k in used_prior or not all(free[i] for i in members):
                 continue
             used_prior.add(k)
-            free[list(members)] = False
+            for i in members:
+                free[i] = False
             people.append(_person(legs, list(members), p, prior=k))
-    rest = np.flatnonzero(free)
-    if len(rest):
+    rest = [i for i, f in enumerate(free) if f]
+    if rest:
+        xy = np.array(xyl)
         labels, _ = mean_shift(xy[rest], p.person_bandwidth_m)
-        people.extend(_people_of_modes(legs, rest.tolist(), labels.tolist(), xy, p))
+        people.extend(_people_of_modes(legs, rest, labels.tolist(), xy, p))
     return people
 
 

@@ -184,28 +184,32 @@ class Tracker:
     def _speed(self, tr: _Track) -> float:
         """Least-squares speed of the detections over the last window (robust to gait sway)."""
         lo = tr.last_t - self.p.speed_window_s
-        h = []
-        for e in reversed(tr.hist):  # time order: only the newest ~20 of the 64 are in the window
-            if e[0] < lo:
-                break
-            h.append(e)
-        h.reverse()
-        m = len(h)
-        if m < 3 or h[-1][0] - h[0][0] < 0.25 * self.p.speed_window_s:
+        if not tr.hist:
             return float(math.hypot(tr.x[2], tr.x[3]))
-        # plain Python: a window holds ~20 detections, too few for numpy to pay off
-        mt = sum(e[0] for e in h) / m
-        mx = sum(e[1] for e in h) / m
-        my = sum(e[2] for e in h) / m
-        den = sx = sy = 0.0
-        for tt, x, y in h:
-            d = tt - mt
-            den += d * d
-            sx += d * (x - mx)
-            sy += d * (y - my)
+        # plain Python, one pass from the newest back (time order: only the newest ~20 of the
+        # 64 are in the window): too few for numpy to pay off
+        t0, x0, y0 = tr.hist[-1]
+        m = 0
+        first = t0
+        st = sx = sy = stt = stx = sty = 0.0
+        for tt, x, y in reversed(tr.hist):
+            if tt < lo:
+                break
+            d, u, v = tt - t0, x - x0, y - y0
+            st += d
+            sx += u
+            sy += v
+            stt += d * d
+            stx += d * u
+            sty += d * v
+            m += 1
+            first = tt
+        if m < 3 or t0 - first < 0.25 * self.p.speed_window_s:
+            return float(math.hypot(tr.x[2], tr.x[3]))
+        den = m * stt - st * st
         if den <= 0:
             return 0.0
-        return math.hypot(sx / den, sy / den)
+        return math.hypot(m * stx - st * sx, m * sty - st * sy) / den
 
     def _motion_state(self, tr: _Track, t: float, first: bool) -> None:
         p = self.p
