@@ -135,8 +135,10 @@ class FreeSpace:
         k = max(1, int(round(bin_rad / abs(angle_increment)))) if angle_increment else 1
         b, m = r.shape
         n = (m // k) * k
-        rb = r[:, :n].reshape(b, -1, k).min(axis=2) if n else r
-        if 0 < n < m:
+        rb = r[:, 0:n:k]
+        for j in range(1, k):  # k strided minima: faster than .min over a short last axis
+            rb = np.minimum(rb, r[:, j:n:k])
+        if n < m:
             rb = np.concatenate([rb, r[:, n:].min(axis=1, keepdims=True)], axis=1)
         return rb.astype(np.float32), angle_increment * k
 

@@ -12,7 +12,11 @@ first scans.
 --fast (flow.md): scans are acknowledged once the frames that needed them are out
 (a frame at t needs every live sensor's data past t: Fuser watermarks); after every
 sensor's end marker the held frames are flushed, `end(detections)` is published and
-the service exits when tracking and the recorder have drained it. Live: a frame goes out
+the service exits when tracking and the recorder have drained it. Frames are clustered
+a batch at a time (one mean shift call for up to CLUSTER_BATCH frames, each as if
+alone) and a batch of one sensor's scans goes through its detector as one stack. The
+tracker runs frames behind under --fast, so there is no motion compensation there (nor
+a tracks subscription). Live: a frame goes out
 as soon as its reference scan is processed, with the other sensors' latest scans moved
 by the tracked people's motion (algorithms/fusion.py; [fusion] max_wait_ms > 0 makes it
 wait that long for slower sensors instead); a silent sensor is never waited for.
@@ -152,7 +156,10 @@ async def main(ctx: ServiceContext) -> int:
             subs.append(("odom", s.id, ctx.bus.subscribe(ctx.keys.odom(s.id))))
     subs.append(("calibration", "", ctx.bus.subscribe(ctx.keys.calibration)))
     subs.append(("end", "", ctx.bus.subscribe(ctx.keys.end("*"))))
-    subs.append(("tracks", "", ctx.bus.subscribe(ctx.keys.tracks)))
+    if not fast:
+        # live only: under --fast the tracker runs frames behind, its tracks never fresh
+        # enough to move another sensor's points to a frame's time (TRACKS_FRESH_NS)
+        subs.append(("tracks", "", ctx.bus.subscribe(ctx.keys.tracks)))
     fg_pub = {s.id: ctx.bus.publisher(ctx.keys.foreground(s.id), reliable=fast, check=False, batch=fast)
               for s in site.sensors}
     det_pub = ctx.bus.publisher(ctx.keys.detections, reliable=True, check=False, batch=fast)
