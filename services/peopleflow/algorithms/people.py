@@ -183,17 +183,21 @@ def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarr
     if priors is not None and len(priors):
         # plain Python: a frame has ~10 legs and ~10 priors, too few for numpy to pay off
         prl = np.asarray(priors, dtype=np.float64).reshape(-1, 2).tolist()
-        d1 = [[math.hypot(x - px, y - py) for px, py in prl] for x, y in xyl]  # (L, K)
-        # a leg may only go to a prior about as near as its nearest one: the middle one of
-        # three people abreast must not take a leg of each neighbour as its "pair"
-        ok = [[d <= lim for d in row] for row, lim in ((row, min(row) + p.exclusive_margin_m) for row in d1)]
         cand: list[tuple[float, int, tuple[int, ...]]] = []
-        for i, row in enumerate(d1):
-            for k, d in enumerate(row):
-                if ok[i][k] and d <= p.prior_gate_m:
-                    cand.append((d + p.single_leg_cost_m, k, (i,)))
+        gate, single = p.prior_gate_m, p.single_leg_cost_m
         reach = p.prior_gate_m + 0.5 * p.max_leg_distance_m
-        near = [[i for i in range(len(d1)) if ok[i][k] and d1[i][k] <= reach] for k in range(len(prl))]
+        near: list[list[int]] = [[] for _ in prl]  # per prior, the legs within reach
+        for i, (x, y) in enumerate(xyl):
+            row = [math.hypot(x - px, y - py) for px, py in prl]
+            # a leg may only go to a prior about as near as its nearest one: the middle one of
+            # three people abreast must not take a leg of each neighbour as its "pair"
+            lim = min(row) + p.exclusive_margin_m
+            for k, d in enumerate(row):
+                if d <= lim:
+                    if d <= gate:
+                        cand.append((d + single, k, (i,)))
+                    if d <= reach:
+                        near[k].append(i)
         for k, idx in enumerate(near):
             for a in range(len(idx)):
                 for b in range(a + 1, len(idx)):
