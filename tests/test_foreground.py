@@ -107,3 +107,29 @@ def test_unknown_beams_of_a_saved_model_learn_a_steady_return():
     person = grazing.copy()
     person[100:108] = 2.0
     assert set(det.detect(person, ANGLES).beams.tolist()) == set(range(100, 108))
+
+
+def test_a_stack_of_scans_gives_what_each_scan_gives_alone():
+    """--fast runs a batch of one sensor's scans through the detector as one stack."""
+    from peopleflow.algorithms.foreground import foreground_many
+
+    rng = np.random.default_rng(0)
+    mean, std = wall(), np.full(N, 0.02, dtype=np.float32)
+    scans = []
+    for k in range(6):
+        r = wall().copy() + rng.normal(0, 0.01, N).astype(np.float32)
+        r[k * 40:k * 40 + 8] = 2.0 + 0.1 * k  # a leg
+        r[N - 5:] = 1.0 + 0.01 * k  # a blob at the very end: must not run into the next scan's start
+        r[:2] = 1.0  # a two-beam blob at the start: dropped, even right after the previous scan's blob
+        if k == 3:
+            r[:] = np.nan  # a scan that saw nothing
+        scans.append(r)
+    stack = np.stack(scans)
+    many = foreground_many(stack, ANGLES, mean, std)
+    assert len(many) == len(scans)
+    for r, (pts, beams, labels) in zip(scans, many, strict=True):
+        p1, b1, l1 = foreground(r, ANGLES, mean, std)
+        assert np.array_equal(pts, p1) and np.array_equal(beams, b1) and np.array_equal(labels, l1)
+    assert len(many[3][0]) == 0 and len(np.unique(many[0][2])) == 2
+    det = BackgroundDetector(type("M", (), {"mean": mean, "std": std})(), bg=None)
+    assert [len(d) for d in det.detect_many(stack, ANGLES)] == [len(m[0]) for m in many]

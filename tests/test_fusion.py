@@ -103,3 +103,35 @@ def test_live_frames_do_not_wait_and_take_the_slow_sensors_latest_scan():
     g.add(sp("other", 300, 0))
     g.add(sp("ref", 390, 0))
     assert g.poll() == []
+
+
+def test_a_batch_of_scans_with_a_bad_one_keeps_the_others():
+    """The fusion service runs a batch of one sensor's scans as one stack; a scan with the
+    wrong beam count or a missing field is reported (with its seq) and the rest go on."""
+    from peopleflow import messages
+    from peopleflow.algorithms.detectors import BackgroundDetector
+    from peopleflow.algorithms.pipeline import SensorCal, SensorStage
+    from peopleflow.services.fusion import process_scans
+
+    n = 181
+    model = type("M", (), {"mean": np.full(n, 5.0, np.float32), "std": np.full(n, 0.02, np.float32)})()
+    stage = SensorStage("a", BackgroundDetector(model), SensorCal(1.0, 2.0, math.pi / 2))
+
+    def scan(seq: int, beams: int = n) -> dict:
+        r = np.full(beams, 5.0, np.float32)
+        r[87:94] = 2.0  # a leg straight ahead
+        return messages.make("scan", "a", seq, 1_000 + seq * 40 * MS, sensor="a", angle_min=-math.pi / 2,
+                             angle_increment=math.pi / (n - 1), ranges=messages.f32_bytes(r))
+
+    msgs = [scan(0), scan(1), scan(2, beams=100), scan(3), scan(4)]
+    del msgs[4]["angle_min"]
+    reports: list[str] = []
+    ctx = type("Ctx", (), {"count": lambda self, k: None, "report": lambda self, line: reports.append(line)})()
+    out = process_scans(stage, msgs, ctx)
+    assert [m["seq"] for _, _, m in out] == [0, 1, 3]
+    assert len(reports) == 2 and "scan 2" in reports[0] and "100 beams" in reports[0] and "scan 4" in reports[1]
+    for sp_, det, _ in out:
+        assert len(det) == 7
+        # 2 m straight ahead of a sensor at (1, 2) facing +y: around (1, 4) in the site frame
+        assert np.allclose(sp_.points.mean(axis=0), [1.0, 4.0], atol=0.05)
+        assert sp_.free is not None and np.isfinite(sp_.free.ranges).all()

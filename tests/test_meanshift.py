@@ -77,3 +77,45 @@ def test_restricted_to_two_legs_and_guided_by_tracks():
     for q in people:
         ys = [y for _, y in q.legs]
         assert len(ys) == 2 and (all(y > 0 for y in ys) or all(y < 0 for y in ys))
+
+
+def test_frames_clustered_together_come_out_as_each_alone():
+    """--fast clusters a batch of frames in one call: a frame's legs and people must not
+    depend on which frames shared the call (and must match clustering it on its own)."""
+    from peopleflow.algorithms.meanshift import mean_shift_groups
+    from peopleflow.algorithms.people import cluster_legs_frames, group_legs_frames
+
+    frames = [busy_frame(seed, people) for seed, people in ((4, 3), (5, 8), (6, 1), (7, 12))]
+    frames[2] = frames[2][:0]  # an empty frame in the middle
+    group = np.concatenate([np.full(len(f), i) for i, f in enumerate(frames)])
+    labels, centres, cgroup = mean_shift_groups(np.concatenate(frames), group, 0.15)
+    at = 0
+    for i, f in enumerate(frames):
+        alone_labels, alone_centres, _ = mean_shift_groups(f, None, 0.15)
+        mine = np.flatnonzero(cgroup == i)
+        assert np.array_equal(centres[mine], alone_centres)
+        if len(f):
+            assert np.array_equal(labels[at:at + len(f)] - mine[0], alone_labels)
+            assert set(labels[at:at + len(f)].tolist()) <= set(mine.tolist())  # never another frame's centre
+        at += len(f)
+    # both levels, batched as fusion does, against one frame at a time
+    none = [None] * len(frames)
+    legs = cluster_legs_frames(frames, none, none, [()] * len(frames))
+    people = group_legs_frames(legs)
+    for i, f in enumerate(frames):
+        alone = group_legs_frames(cluster_legs_frames([f], [None], [None], [()]))[0]
+        assert [(q.x, q.y, q.legs) for q in people[i]] == [(q.x, q.y, q.legs) for q in alone]
+    assert [len(q) for q in people] == [3, 8, 0, 12]  # every person of the synthetic frames
+
+
+def test_grouped_mean_shift_agrees_with_the_exact_one():
+    from sklearn.metrics import adjusted_rand_score
+
+    from peopleflow.algorithms.meanshift import mean_shift_groups
+
+    for seed in range(5):
+        pts = busy_frame(seed, 6)
+        exact_labels, exact_centres = mean_shift(pts, 0.15)  # dense path: every seed sees every point
+        labels, centres, _ = mean_shift_groups(pts, None, 0.15)
+        assert len(centres) == len(exact_centres)
+        assert adjusted_rand_score(exact_labels, labels) == 1.0

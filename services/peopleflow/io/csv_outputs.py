@@ -39,14 +39,18 @@ def t_ms(stamp_ns: int) -> str:
     return f"{sign}{ms}.{rem:06d}".rstrip("0")
 
 
+_NEG_ZERO = {d: "-0." + "0" * d for d in range(10)}
+
+
 def _num(v: Any, digits: int = 4) -> str:
+    """A number with `digits` decimals; "" for None, NaN and inf; never "-0.0000"."""
     if v is None:
         return ""
     f = float(v)
-    if not math.isfinite(f):
+    if not -math.inf < f < math.inf:
         return ""
-    s = f"{f:.{digits}f}"
-    return "0." + "0" * digits if s == "-0." + "0" * digits else s  # no "-0.0000"
+    s = "%.*f" % (digits, f)  # noqa: UP031 (a third faster than an f-string with a nested spec; runs per value)
+    return s[1:] if s[0] == "-" and s == _NEG_ZERO.get(digits) else s
 
 
 def _opt(d: dict[str, Any], key: str) -> str:

@@ -13,8 +13,8 @@ from types import SimpleNamespace
 from typing import Any
 
 from .. import graph, messages
-from ..algorithms.events import Event, EventDetector
-from ..algorithms.pipeline import Params
+from ..algorithms.events import Event, EventDetector, EventParams
+from ..algorithms.params import from_dict
 from .base import OneInputStage, ServiceContext, await_consumers
 
 
@@ -37,8 +37,8 @@ def event_message(seq: int, e: Event) -> dict[str, Any]:
 
 
 async def main(ctx: ServiceContext) -> int:
-    params = Params.from_site(ctx.site)
-    det = EventDetector(ctx.site.portals, params.events)
+    # the events table only: importing the whole pipeline (scipy) would cost every run its start-up time
+    det = EventDetector(ctx.site.portals, from_dict(EventParams, ctx.site.params("events")))
     pubs = {k: ctx.bus.publisher(ctx.keys.events(k), reliable=True, check=False) for k in ("enter", "exit", "walk", "stop")}
     gate = ctx.gate(graph.EVENTS)
     seq = 0
