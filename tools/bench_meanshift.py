@@ -7,6 +7,10 @@ clusters them with the leg bandwidth, and prints the median time of each, the sp
 and the agreement (adjusted Rand index, cluster counts), against the 40 ms frame
 period of a 25 Hz SICK. 3 and 8 people (~100-250 points: the simulated hall's frames
 hold ~50) take the dense path (meanshift.DENSE_MAX), the busier ones the pair list.
+
+Then the --fast case: --frames small frames (--batch-people people each) clustered one
+call per frame against one mean_shift_groups call for all of them (what fusion does with
+a batch of frames), per frame.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import time
 
 import numpy as np
 
-from peopleflow.algorithms.meanshift import mean_shift
+from peopleflow.algorithms.meanshift import mean_shift, mean_shift_groups
 from peopleflow.algorithms.people import ClusterParams
 
 
@@ -41,6 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--people", type=int, nargs="+", default=[3, 8, 20, 40, 80])
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--frames", type=int, default=64, help="frames in one batch (fusion's CLUSTER_BATCH)")
+    ap.add_argument("--batch-people", type=int, default=3, help="people per frame of the batch")
     args = ap.parse_args(argv)
     from sklearn.cluster import MeanShift
     from sklearn.metrics import adjusted_rand_score
@@ -57,6 +63,16 @@ def main(argv: list[str] | None = None) -> int:
         ari = adjusted_rand_score(ref.labels_, labels)
         print(f"{n:>6} {len(pts):>6} {ours * 1e3:8.2f} {sk * 1e3:10.1f} {sk / ours:7.0f}x {ari:6.3f} "
               f"{len(centres):>5}/{len(ref.cluster_centers_):<6}")
+    frames = [busy_frame(args.batch_people, seed) for seed in range(args.frames)]
+    group = np.concatenate([np.full(len(f), i) for i, f in enumerate(frames)])
+    stacked = np.concatenate(frames)
+    one = timed(lambda: [mean_shift(f, h) for f in frames], args.repeat) / len(frames)
+    grouped = timed(lambda: mean_shift_groups(stacked, group, h), args.repeat) / len(frames)
+    _, _, cgroup = mean_shift_groups(stacked, group, h)
+    same = sum(len(mean_shift(f, h)[1]) == int((cgroup == i).sum()) for i, f in enumerate(frames))
+    print(f"{args.frames} frames of {args.batch_people} people ({len(stacked) / len(frames):.0f} points each): "
+          f"one call per frame {one * 1e3:.3f} ms/frame, one grouped call {grouped * 1e3:.3f} ms/frame "
+          f"({one / grouped:.1f}x); same cluster count in {same}/{len(frames)} frames")
     return 0
 
 
