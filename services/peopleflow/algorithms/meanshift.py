@@ -188,15 +188,21 @@ def _merge_modes(modes: np.ndarray, counts: np.ndarray, groups: np.ndarray, band
     uniq, ugroup = uniq[order], ugroup[order]
     if len(uniq) == 1:
         return uniq, ugroup
-    uq = np.column_stack([uniq, ugroup * far])
-    neigh = cKDTree(uq).query_ball_point(uq, bandwidth)
+    # greedy over the few modes that have a neighbour: a pair (i < j: i the denser) is taken
+    # in order of i, when i's own fate is settled
+    close = _tree(np.column_stack([uniq, ugroup * far])).query_pairs(bandwidth, output_type="ndarray")
     keep = np.ones(len(uniq), dtype=bool)
-    for i in range(len(uniq)):
-        if keep[i]:
-            for j in neigh[i]:
-                if j > i:
-                    keep[j] = False
+    if len(close):
+        close = close[np.lexsort((close[:, 1], close[:, 0]))]
+        for i, j in close.tolist():
+            if keep[i]:
+                keep[j] = False
     return uniq[keep], ugroup[keep]
+
+
+def _tree(points: np.ndarray) -> cKDTree:
+    # built once, queried once: the sliding-midpoint tree builds faster than the balanced one
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
 
 
 def mean_shift_groups(
@@ -230,13 +236,12 @@ def mean_shift_groups(
     tol = bandwidth * 1e-3 if tol is None else tol
     far = 10.0 * (float(np.ptp(p, axis=0).max()) + reach * bandwidth) + 1.0
     q = np.column_stack([p, g * far])
-    pairs = cKDTree(q).query_pairs(reach * bandwidth, output_type="ndarray")
+    pairs = _tree(q).query_pairs(reach * bandwidth, output_type="ndarray")
     # both directions plus each point with itself: (seed i, point j), by seed then point so
     # that every seed sums its points in the same order whatever else is in the call
-    si = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])
-    pj = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
-    order = np.argsort(si * n + pj)
-    s, pj = si[order], pj[order]
+    key = np.concatenate([pairs[:, 0] * n + pairs[:, 1], pairs[:, 1] * n + pairs[:, 0], np.arange(n) * (n + 1)])
+    key.sort()
+    s, pj = np.divmod(key, n)
     x, y, ww = p[pj, 0], p[pj, 1], w[pj]
     seeds = p.copy()
     h2, tol2 = bandwidth * bandwidth, tol * tol
@@ -277,6 +282,13 @@ def mean_shift_groups(
             alive[gone] = False
     keep = np.flatnonzero(alive)
     centres, cgroup = _merge_modes(seeds[keep], counts[keep], g[keep], bandwidth, far)
-    cq = np.column_stack([centres, cgroup * far])
-    labels = cKDTree(cq).query(q)[1] if len(centres) > 1 else np.zeros(n, dtype=np.int64)
+    labels = np.zeros(n, dtype=np.int64)
+    if len(centres) > 1:
+        # nearest centre of the point's own group; almost always within reach (a bounded
+        # search is cheaper), the rare point beyond it gets an unbounded one
+        tree = _tree(np.column_stack([centres, cgroup * far]))
+        d, labels = tree.query(q, distance_upper_bound=reach * bandwidth)
+        lost = np.flatnonzero(~np.isfinite(d))
+        if len(lost):
+            labels[lost] = tree.query(q[lost])[1]
     return labels.astype(np.int64), centres, cgroup
