@@ -152,10 +152,14 @@ def _split_group(idx: list[int], xy: np.ndarray, max_d: float) -> list[list[int]
 
 
 def _person(legs: list[Leg], members: list[int], p: ClusterParams, prior: int = -1) -> Person:
-    ls = [legs[i] for i in members]
-    if len(ls) == 1:
-        a = ls[0]
+    if len(members) == 1:
+        a = legs[members[0]]
         return Person(float(a.x), float(a.y), float(p.one_leg_score * a.score), [(a.x, a.y)], a.sensors, prior)
+    if len(members) == 2:  # the usual person: no generator sums
+        a, b = legs[members[0]], legs[members[1]]
+        return Person(float((a.x + b.x) / 2), float((a.y + b.y) / 2), float(p.two_leg_score * ((a.score + b.score) / 2)),
+                      [(a.x, a.y), (b.x, b.y)], a.sensors | b.sensors, prior)
+    ls = [legs[i] for i in members]
     m = len(ls)
     x = sum(lg.x for lg in ls) / m
     y = sum(lg.y for lg in ls) / m

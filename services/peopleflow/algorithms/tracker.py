@@ -94,6 +94,64 @@ class TrackOut:
     last_y: float
 
 
+class _SpeedWindow:
+    """A track's detections of the last `window_s` seconds and their least-squares speed.
+
+    The regression's sums are kept up to date as detections come and go (relative to an
+    origin near them, re-based now and then so float64 keeps the precision), so a frame
+    costs a few operations per track instead of a pass over the window.
+    """
+
+    __slots__ = ("window_s", "pts", "origin", "sums", "adds")
+    REBASE_EVERY = 256
+
+    def __init__(self, window_s: float):
+        self.window_s = window_s
+        self.pts: deque[tuple[float, float, float]] = deque()
+        self.origin = (0.0, 0.0, 0.0)
+        self.sums = [0.0] * 6  # st, sx, sy, stt, stx, sty
+        self.adds = 0
+
+    def _acc(self, t: float, x: float, y: float, sign: float) -> None:
+        t0, x0, y0 = self.origin
+        d, u, v = t - t0, x - x0, y - y0
+        s = self.sums
+        s[0] += sign * d
+        s[1] += sign * u
+        s[2] += sign * v
+        s[3] += sign * d * d
+        s[4] += sign * d * u
+        s[5] += sign * d * v
+
+    def add(self, t: float, x: float, y: float) -> None:
+        pts = self.pts
+        pts.append((t, x, y))
+        lo = t - self.window_s
+        while pts[0][0] < lo:
+            self._acc(*pts.popleft(), -1.0)
+        self.adds += 1
+        if self.adds >= self.REBASE_EVERY or len(pts) == 1:
+            self.adds = 0
+            self.origin = pts[-1]
+            self.sums = [0.0] * 6
+            for e in pts:
+                self._acc(*e, 1.0)
+        else:
+            self._acc(t, x, y, 1.0)
+
+    def speed(self) -> float | None:
+        """None while the window holds too little (under 3 detections or a quarter of its span)."""
+        pts = self.pts
+        m = len(pts)
+        if m < 3 or pts[-1][0] - pts[0][0] < 0.25 * self.window_s:
+            return None
+        st, sx, sy, stt, stx, sty = self.sums
+        den = m * stt - st * st
+        if den <= 0:
+            return 0.0
+        return math.hypot(m * stx - st * sx, m * sty - st * sy) / den
+
+
 @dataclass
 class _Track:
     id: int
@@ -111,7 +169,7 @@ class _Track:
     heading: float = 0.0
     heading_known: bool = False
     legs: list[tuple[float, float]] = field(default_factory=list)
-    hist: deque = field(default_factory=lambda: deque(maxlen=64))
+    window: _SpeedWindow | None = None  # the detections of the last speed_window_s
     near_since: float | None = None  # merge bookkeeping
     seen_now: bool = False
     absent: float = 0.0  # time unseen while its place was in plain view (not occluded)
@@ -176,40 +234,16 @@ class Tracker:
         P = (p.r_meas_m**2, 0.0, p.init_speed_std**2)
         tr = _Track(0, [float(person.x), float(person.y), 0.0, 0.0], P, t, (person.x, person.y), t, (person.x, person.y))
         tr.legs = list(person.legs)
-        tr.hist.append((t, person.x, person.y))
+        tr.window = _SpeedWindow(p.speed_window_s)
+        tr.window.add(t, person.x, person.y)
         tr.state_since = t
         tr.seen_now = True
         return tr
 
     def _speed(self, tr: _Track) -> float:
         """Least-squares speed of the detections over the last window (robust to gait sway)."""
-        lo = tr.last_t - self.p.speed_window_s
-        if not tr.hist:
-            return float(math.hypot(tr.x[2], tr.x[3]))
-        # plain Python, one pass from the newest back (time order: only the newest ~20 of the
-        # 64 are in the window): too few for numpy to pay off
-        t0, x0, y0 = tr.hist[-1]
-        m = 0
-        first = t0
-        st = sx = sy = stt = stx = sty = 0.0
-        for tt, x, y in reversed(tr.hist):
-            if tt < lo:
-                break
-            d, u, v = tt - t0, x - x0, y - y0
-            st += d
-            sx += u
-            sy += v
-            stt += d * d
-            stx += d * u
-            sty += d * v
-            m += 1
-            first = tt
-        if m < 3 or t0 - first < 0.25 * self.p.speed_window_s:
-            return float(math.hypot(tr.x[2], tr.x[3]))
-        den = m * stt - st * st
-        if den <= 0:
-            return 0.0
-        return math.hypot(m * stx - st * sx, m * sty - st * sy) / den
+        v = tr.window.speed() if tr.window is not None else None
+        return float(math.hypot(tr.x[2], tr.x[3])) if v is None else v
 
     def _motion_state(self, tr: _Track, t: float, first: bool) -> None:
         p = self.p
@@ -362,7 +396,7 @@ class Tracker:
         tr.last_t = t
         tr.last_xy = (d.x, d.y)
         tr.legs = list(d.legs)
-        tr.hist.append((t, d.x, d.y))
+        tr.window.add(t, d.x, d.y)
         tr.seen_now = True
         tr.absent = 0.0
 
