@@ -59,3 +59,16 @@ def test_garbage_is_a_message_error():
         messages.decode(b"\xc1\xff garbage")
     with pytest.raises(messages.MessageError, match="not a map"):
         messages.decode(msgpack.packb([1, 2, 3]))
+
+
+def test_the_wire_format_is_plain_messagepack():
+    """Our codec (msgspec) and the reference msgpack package read each other's bytes: any
+    MessagePack reader (Foxglove, a user's script) decodes what is on the bus and in captures."""
+    for kind, msg in examples().items():
+        ours = messages.encode(msg)
+        assert msgpack.unpackb(ours, raw=False) == msg, kind
+        assert messages.decode(msgpack.packb(msg, use_bin_type=True)) == msg, kind
+    # numpy scalars that slip into a message are written as their Python values
+    m = dict(examples()["scan"], seq=np.int64(7), angle_min=np.float32(-2.0))
+    back = msgpack.unpackb(messages.encode(m, check=False), raw=False)
+    assert back["seq"] == 7 and back["angle_min"] == -2.0

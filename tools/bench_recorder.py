@@ -24,7 +24,6 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))
 
-import msgpack  # noqa: E402
 import numpy as np  # noqa: E402
 
 from peopleflow import graph, messages  # noqa: E402
@@ -76,7 +75,7 @@ async def bench(args: argparse.Namespace) -> int:
         def payload(s: str, i: int) -> bytes:
             m = templates[s]
             m["seq"], m["stamp_ns"], m["ranges"] = i, t_first + i * 20_000_000, profiles[i % len(profiles)]
-            return msgpack.packb(m, use_bin_type=True)
+            return messages.encode(m, check=False)
         async with Bus(site, "bench", listen=True) as bus:
             flows = bus.subscribe(bus.keys.flow("recorder"))
             proc = start_recorder(site_path, folder / "out", env, fast=not args.live)

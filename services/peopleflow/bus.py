@@ -43,7 +43,7 @@ from collections.abc import AsyncIterator, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-import msgpack
+import msgspec
 import zenoh
 import zenoh.ext as zext
 
@@ -281,11 +281,13 @@ class Subscription:
 # bus's share of a --fast run.
 BATCH_BYTES = 64 * 1024  # zenoh's own batch size: a fuller batch goes out at once
 BATCH_MESSAGES = 256
+_BATCH_ENCODER = msgspec.msgpack.Encoder()
+_BATCH_DECODER = msgspec.msgpack.Decoder(list[bytes])  # typed: a payload of anything else is no batch
 _ARRAY_FIRST_BYTES = frozenset([*range(0x90, 0xA0), 0xDC, 0xDD])
 
 
 def pack_batch(payloads: list[bytes]) -> bytes:
-    return msgpack.packb(payloads, use_bin_type=True)
+    return _BATCH_ENCODER.encode(payloads)
 
 
 def unpack_batch(payload: bytes) -> list[bytes] | None:
@@ -293,12 +295,9 @@ def unpack_batch(payload: bytes) -> list[bytes] | None:
     if not payload or payload[0] not in _ARRAY_FIRST_BYTES:
         return None
     try:
-        items = msgpack.unpackb(payload, raw=False)
-    except Exception:  # not msgpack at all: a bad message, the consumer reports it
+        return _BATCH_DECODER.decode(payload)
+    except msgspec.DecodeError:  # not an array of bins: a bad message, the consumer reports it
         return None
-    if isinstance(items, list) and all(type(i) is bytes for i in items):
-        return items
-    return None
 
 
 @dataclass

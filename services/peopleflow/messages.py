@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import fastjsonschema
-import msgpack
+import msgspec
 import numpy as np
 
 SCHEMA_VERSION = 1
@@ -81,16 +81,28 @@ def make(kind: str, source: str, seq: int, stamp_ns: int, **fields: Any) -> dict
     return {"kind": kind, "v": SCHEMA_VERSION, "source": source, "seq": int(seq), "stamp_ns": int(stamp_ns), **fields}
 
 
+# msgspec's MessagePack codec: the same wire format as the msgpack package, two to three
+# times faster to encode and decode our messages (every stage decodes and encodes each one)
+def _numpy_scalar(obj: Any) -> Any:
+    if isinstance(obj, np.generic):  # a numpy float or int: its Python value
+        return obj.item()
+    raise TypeError(f"cannot encode objects of type {type(obj).__name__}")
+
+
+_ENCODER = msgspec.msgpack.Encoder(enc_hook=_numpy_scalar)
+_DECODER = msgspec.msgpack.Decoder()
+
+
 def encode(msg: dict[str, Any], check: bool = True) -> bytes:
     if check:
         validate(msg)
-    return msgpack.packb(msg, use_bin_type=True)
+    return _ENCODER.encode(msg)
 
 
 def decode(data: bytes | bytearray | memoryview, check: bool = True) -> dict[str, Any]:
     try:
-        msg = msgpack.unpackb(data, raw=False)
-    except Exception as e:  # msgpack raises several unrelated types for bad input
+        msg = _DECODER.decode(data)
+    except msgspec.DecodeError as e:
         raise MessageError(f"not msgpack: {e}") from None
     if check:
         validate(msg)

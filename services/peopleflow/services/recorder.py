@@ -13,7 +13,7 @@ Subscribes to `pf/<site>/**` and, for every sample:
 
 A message that does not decode (or lacks the envelope) is still written to its
 key's channel, so nothing is lost, counted in `bad_messages` and reported once
-per key on stderr. Messages are decoded with a plain msgpack unpack and only
+per key on stderr. Messages are decoded without schema validation and only
 the envelope is checked: producers validate what they publish, and the
 recorder must not spend its budget on full schema validation.
 
@@ -40,9 +40,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import msgpack
-
-from .. import graph
+from .. import graph, messages
 from ..io.csv_outputs import CsvOutputs
 from ..io.foxglove import FoxgloveMirror
 from ..io.mcap_writer import CaptureWriter, ChannelSpec, bus_channel
@@ -170,9 +168,9 @@ class Recorder:
         data_seen = False
         for topic, payload in batch:
             try:
-                msg = msgpack.unpackb(payload, raw=False)
-            except Exception as e:  # msgpack raises several unrelated types
-                msg, err = None, f"not msgpack ({type(e).__name__}: {e})"
+                msg = messages.decode(payload, check=False)
+            except messages.MessageError as e:
+                msg, err = None, str(e)
             else:
                 err = None
             k = keys.get(topic) or self._new_key(topic, msg)
