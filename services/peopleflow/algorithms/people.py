@@ -111,29 +111,34 @@ def _split_group(idx: list[int], xy: np.ndarray, max_d: float) -> list[list[int]
     if len(idx) == 2:
         a, b = idx
         return [idx] if math.hypot(xy[a, 0] - xy[b, 0], xy[a, 1] - xy[b, 1]) <= max_d else [[a], [b]]
-    sub = xy[idx]
-    d = np.hypot(*(sub[:, None, :] - sub[None, :, :]).transpose(2, 0, 1))
     n = len(idx)
     if n <= 8:
+        # plain Python: a mode gathers a handful of legs
+        sub = xy[idx].tolist()
+        d = [[math.hypot(ax - bx, ay - by) for bx, by in sub] for ax, ay in sub]
         best: tuple[int, float, list[tuple[int, int]]] = (0, 0.0, [])
 
         def search(rest: tuple[int, ...], pairs: list[tuple[int, int]], cost: float) -> None:
             nonlocal best
-            if len(pairs) + len(rest) // 2 < best[0]:
-                return  # cannot beat the best pair count
+            bound = len(pairs) + len(rest) // 2
+            if bound < best[0] or (bound == best[0] and cost >= best[1]):
+                return  # cannot beat the best: not more pairs, and distances only add
             if not rest:
                 if len(pairs) > best[0] or (len(pairs) == best[0] and cost < best[1]):
                     best = (len(pairs), cost, list(pairs))
                 return
             i, others = rest[0], rest[1:]
             search(others, pairs, cost)  # i stays alone
+            di = d[i]
             for j in others:
-                if d[i, j] <= max_d:
-                    search(tuple(k for k in others if k != j), [*pairs, (i, j)], cost + float(d[i, j]))
+                if di[j] <= max_d:
+                    search(tuple(k for k in others if k != j), [*pairs, (i, j)], cost + di[j])
 
         search(tuple(range(n)), [], 0.0)
         chosen = best[2]
     else:
+        sub = xy[idx]
+        d = np.hypot(*(sub[:, None, :] - sub[None, :, :]).transpose(2, 0, 1))
         iu, ju = np.triu_indices(n, 1)
         order = np.argsort(d[iu, ju], kind="stable")
         taken = np.zeros(n, dtype=bool)
