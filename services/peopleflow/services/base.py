@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import os
 import signal
 import sys
@@ -253,6 +254,9 @@ async def _serve(site: Site, name: str, main: ServiceMain, options: ServiceOptio
 
 
 def run_service(site: Site, name: str, main: ServiceMain, options: ServiceOptions | None = None) -> int:
+    # What is alive now (modules, numpy, zenoh: ~10^5 objects) lives as long as the process:
+    # out of the collector's sight, a full collection only walks what the service made since
+    gc.freeze()
     return asyncio.run(_serve(site, name, main, options or ServiceOptions()))
 
 
