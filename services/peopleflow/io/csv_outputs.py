@@ -17,7 +17,6 @@ flushed with the capture); `peopleflow export` rewrites them from a capture.
 
 from __future__ import annotations
 
-import csv
 import math
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -57,40 +56,57 @@ def _opt(d: dict[str, Any], key: str) -> str:
     return _num(d.get(key)) if key in d else ""
 
 
-def tracks_rows(msg: dict[str, Any], mobile: bool = False) -> list[list[str]]:
-    """One row per track of a `tracks` message."""
+def _field(text: str) -> str:
+    """A text field as the csv module writes it (quoted only when it must be)."""
+    if any(c in text for c in ',"\r\n'):
+        return '"' + text.replace('"', '""') + '"'
+    return text
+
+
+def tracks_rows(msg: dict[str, Any], mobile: bool = False) -> list[str]:
+    """One line per track of a `tracks` message."""
     t = t_ms(msg["stamp_ns"])
     rows = []
     for tr in msg["tracks"]:
-        row = [t, str(int(tr["id"])), _num(tr["x"]), _num(tr["y"]), _num(tr["vx"]), _num(tr["vy"]),
-               _num(tr["heading"]), str(tr["state"])]
+        x, y, vx, vy, h = float(tr["x"]), float(tr["y"]), float(tr["vx"]), float(tr["vy"]), float(tr["heading"])
+        tid, state = int(tr["id"]), _field(str(tr["state"]))
+        # one format for the whole line (runs per track and frame); the general path for
+        # what it cannot write as _num does (non-finite values, a negative zero)
+        line = "%s,%d,%.4f,%.4f,%.4f,%.4f,%.4f,%s" % (t, tid, x, y, vx, vy, h, state)  # noqa: UP031
+        v = x + y + vx + vy + h
+        if v - v != 0 or "-0.0000" in line:  # some value not finite (NaN - NaN is NaN), or a -0
+            line = ",".join([t, str(tid), _num(x), _num(y), _num(vx), _num(vy), _num(h), state])
         if mobile:
-            row += [_opt(tr, "sx"), _opt(tr, "sy")]
-        rows.append(row)
+            line += f",{_opt(tr, 'sx')},{_opt(tr, 'sy')}"
+        rows.append(line)
     return rows
 
 
-def event_rows(msg: dict[str, Any], mobile: bool = False) -> list[list[str]]:
-    """The row of an `event` message (portal empty for walk / stop)."""
+def event_rows(msg: dict[str, Any], mobile: bool = False) -> list[str]:
+    """The line of an `event` message (portal empty for walk / stop)."""
     portal = msg.get("portal") or ""
-    return [[t_ms(msg["stamp_ns"]), str(int(msg["track_id"])), str(msg["event"]), _num(msg["x"]), _num(msg["y"]),
-             _num(msg["angle"]), str(portal)]]
+    return [",".join([t_ms(msg["stamp_ns"]), str(int(msg["track_id"])), _field(str(msg["event"])), _num(msg["x"]),
+                      _num(msg["y"]), _num(msg["angle"]), _field(str(portal))])]
 
 
-def detections_rows(msg: dict[str, Any], mobile: bool = False) -> list[list[str]]:
-    """One row per detection of a `detections` message."""
+def detections_rows(msg: dict[str, Any], mobile: bool = False) -> list[str]:
+    """One line per detection of a `detections` message."""
     t = t_ms(msg["stamp_ns"])
     rows = []
     for d in msg["detections"]:
-        row = [t, _num(d["x"]), _num(d["y"]), _num(d["score"])]
+        x, y, sc = float(d["x"]), float(d["y"]), float(d["score"])
+        line = "%s,%.4f,%.4f,%.4f" % (t, x, y, sc)  # noqa: UP031
+        v = x + y + sc
+        if v - v != 0 or "-0.0000" in line:
+            line = ",".join([t, _num(x), _num(y), _num(sc)])
         if mobile:
-            row += [_opt(d, "sx"), _opt(d, "sy")]
-        rows.append(row)
+            line += f",{_opt(d, 'sx')},{_opt(d, 'sy')}"
+        rows.append(line)
     return rows
 
 
-# kind -> (file name, header, mobile columns appended?, rows function). target.csv / cmd.csv join here.
-TABLES: dict[str, tuple[str, tuple[str, ...], bool, Callable[[dict[str, Any], bool], list[list[str]]]]] = {
+# kind -> (file name, header, mobile columns appended?, lines function). target.csv / cmd.csv join here.
+TABLES: dict[str, tuple[str, tuple[str, ...], bool, Callable[[dict[str, Any], bool], list[str]]]] = {
     "tracks": ("tracks.csv", TRACKS_HEADER, True, tracks_rows),
     "event": ("events.csv", EVENTS_HEADER, False, event_rows),
     "detections": ("detections.csv", DETECTIONS_HEADER, True, detections_rows),
@@ -119,7 +135,6 @@ class CsvOutputs:
         self.mobile = mobile
         self.rows: dict[str, int] = {}
         self._files: dict[str, TextIO] = {}
-        self._writers: dict[str, Any] = {}
         for kind in kinds:
             name = TABLES[kind][0]
             header = header_of(kind, mobile)
@@ -128,10 +143,9 @@ class CsvOutputs:
             if append and path.exists() and _first_line(path) == ",".join(header):
                 mode = "a"
             fh = open(path, mode, newline="", encoding="utf-8")
-            w = csv.writer(fh, lineterminator="\n")
             if mode == "w":
-                w.writerow(header)
-            self._files[kind], self._writers[kind] = fh, w
+                fh.write(",".join(header) + "\n")
+            self._files[kind] = fh
             self.rows[kind] = 0
 
     def paths(self) -> dict[str, Path]:
@@ -139,11 +153,12 @@ class CsvOutputs:
 
     def write(self, msg: dict[str, Any]) -> int:
         kind = msg.get("kind")
-        w = self._writers.get(kind)
-        if w is None:
+        fh = self._files.get(kind)
+        if fh is None:
             return 0
         rows = TABLES[kind][3](msg, self.mobile)  # build all rows first: a bad message writes none
-        w.writerows(rows)
+        if rows:
+            fh.write("\n".join(rows) + "\n")
         self.rows[kind] += len(rows)
         return len(rows)
 
@@ -155,7 +170,6 @@ class CsvOutputs:
         for fh in self._files.values():
             fh.close()
         self._files.clear()
-        self._writers.clear()
 
     def __enter__(self) -> CsvOutputs:
         return self

@@ -192,13 +192,22 @@ _PALETTE = [(0.90, 0.30, 0.24), (0.18, 0.55, 0.80), (0.20, 0.68, 0.38), (0.95, 0
             (0.56, 0.27, 0.68), (0.10, 0.74, 0.61), (0.83, 0.33, 0.60), (0.50, 0.55, 0.55)]
 
 
+def _color_json(r: float, g: float, b: float, a: float) -> str:
+    return '{"r":%.2f,"g":%.2f,"b":%.2f,"a":%.2f}' % (r, g, b, a)  # noqa: UP031
+
+
+# per palette entry: (walking, standing) colour, formatted once
+_COLORS = [(_color_json(r, g, b, 0.85), _color_json(r, g, b, 0.5)) for r, g, b in _PALETTE]
+_STATES = {s: json.dumps(s) for s in ("walk", "stop", "")}
+
+
 def scene_update_json(tracks: list[dict[str, Any]], stamp_ns: int, frame_id: str = ROOT_FRAME) -> bytes:
     """Every frame replaces the whole scene: delete all, then one entity (cylinder + id text) per track.
 
     Formatted as text, not through json.dumps of nested dicts (10x faster; it runs per fused frame).
     """
-    t = _time(stamp_ns)
-    ts = '{"sec":%d,"nsec":%d}' % (t["sec"], t["nsec"])  # noqa: UP031 (JSON braces read better with %)
+    ns = max(0, int(stamp_ns))
+    ts = '{"sec":%d,"nsec":%d}' % divmod(ns, 1_000_000_000)  # noqa: UP031 (JSON braces read better with %)
     fid = json.dumps(frame_id)
     ents = []
     for tr in tracks:
@@ -209,9 +218,9 @@ def scene_update_json(tracks: list[dict[str, Any]], stamp_ns: int, frame_id: str
         heading = float(tr.get("heading", 0.0) or 0.0)
         if not math.isfinite(heading):
             heading = 0.0
-        r, g, b = _PALETTE[tid % len(_PALETTE)]
         state = str(tr.get("state", ""))
-        alpha = 0.85 if state == "walk" else 0.5
+        state_json = _STATES.get(state) or json.dumps(state)
+        walking, standing = _COLORS[tid % len(_COLORS)]
         qz, qw = math.sin(heading / 2.0), math.cos(heading / 2.0)
         ents.append(
             '{"timestamp":%s,"frame_id":%s,"id":"track-%d","lifetime":{"sec":0,"nsec":0},"frame_locked":false,'  # noqa: UP031 (JSON braces read better with %)
@@ -219,10 +228,10 @@ def scene_update_json(tracks: list[dict[str, Any]], stamp_ns: int, frame_id: str
             # every primitive list present, even empty: viewers need not guess defaults
             '"arrows":[],"cubes":[],"spheres":[],"lines":[],"triangles":[],"models":[],'
             '"cylinders":[{"pose":{"position":{"x":%.4f,"y":%.4f,"z":0.85},"orientation":{"x":0,"y":0,"z":%.6f,"w":%.6f}},'
-            '"size":{"x":0.45,"y":0.45,"z":1.7},"bottom_scale":1,"top_scale":1,"color":{"r":%.2f,"g":%.2f,"b":%.2f,"a":%.2f}}],'
+            '"size":{"x":0.45,"y":0.45,"z":1.7},"bottom_scale":1,"top_scale":1,"color":%s}],'
             '"texts":[{"pose":{"position":{"x":%.4f,"y":%.4f,"z":1.9},"orientation":{"x":0,"y":0,"z":0,"w":1}},'
             '"billboard":true,"font_size":14,"scale_invariant":true,"color":{"r":1,"g":1,"b":1,"a":1},"text":"%d"}]}'
-            % (ts, fid, tid, json.dumps(state), x, y, qz, qw, r, g, b, alpha, x, y, tid)
+            % (ts, fid, tid, state_json, x, y, qz, qw, walking if state == "walk" else standing, x, y, tid)
         )
     return ('{"deletions":[{"timestamp":%s,"type":1,"id":""}],"entities":[%s]}' % (ts, ",".join(ents))).encode()  # noqa: UP031 (JSON braces read better with %)
 
