@@ -51,12 +51,12 @@ def free_of(msg: dict[str, Any]) -> list[FreeSpace]:
 
 
 def track_dict(tr: TrackOut, ref_pose: list[float] | None) -> dict[str, Any]:
-    d: dict[str, Any] = dict(
-        id=tr.id, x=tr.x, y=tr.y, vx=tr.vx, vy=tr.vy, heading=tr.heading, state=tr.state, age=tr.age,
-        hits=tr.hits, coasting=tr.coasting, legs=[[float(a), float(b)] for a, b in tr.legs],
-        first_ns=tr.first_ns, first_x=tr.first_x, first_y=tr.first_y,
-        last_ns=tr.last_ns, last_x=tr.last_x, last_y=tr.last_y,
-    )
+    d: dict[str, Any] = {
+        "id": tr.id, "x": tr.x, "y": tr.y, "vx": tr.vx, "vy": tr.vy, "heading": tr.heading, "state": tr.state,
+        "age": tr.age, "hits": tr.hits, "coasting": tr.coasting, "legs": [[float(a), float(b)] for a, b in tr.legs],
+        "first_ns": tr.first_ns, "first_x": tr.first_x, "first_y": tr.first_y,
+        "last_ns": tr.last_ns, "last_x": tr.last_x, "last_y": tr.last_y,
+    }
     if ref_pose is not None:
         sx, sy = inverse_pose(np.array([[tr.x, tr.y]]), *ref_pose)[0]
         d["sx"], d["sy"] = float(sx), float(sy)
