@@ -8,9 +8,9 @@ and the agreement (adjusted Rand index, cluster counts), against the 40 ms frame
 period of a 25 Hz SICK. 3 and 8 people (~100-250 points: the simulated hall's frames
 hold ~50) take the dense path (meanshift.DENSE_MAX), the busier ones the pair list.
 
-Then the --fast case: --frames small frames (--batch-people people each) clustered one
-call per frame against one mean_shift_groups call for all of them (what fusion does with
-a batch of frames), per frame.
+Then the --fast case, on the fused frames of --hall-seconds of the simulated hall (two
+sensors, the real detectors and fusion): one mean_shift call per frame against one
+mean_shift_groups call per batch of --frames frames (what fusion does), per frame.
 """
 
 from __future__ import annotations
@@ -32,6 +32,24 @@ def busy_frame(people: int, seed: int = 0) -> np.ndarray:
     return np.concatenate([c + rng.normal(0, 0.03, (int(rng.integers(4, 25)), 2)) for c in legs])
 
 
+def hall_frames(seconds: float, seed: int = 3) -> list[np.ndarray]:
+    """The fused points of each frame of a simulated hall (true calibration, fitted backgrounds)."""
+    from eval_sim import chain_for
+    from peopleflow.sim import presets
+    from peopleflow.sim.simulate import simulate
+
+    res = simulate(presets.get("hall"), seconds, seed)
+    chain = chain_for(res)
+    order = sorted((chain.stages[sid].t_ref(sc.stamp_ns), sid, i) for sid, lst in res.scans.items() for i, sc in enumerate(lst))
+    out = []
+    for _, sid, i in order:
+        sc = res.scans[sid][i]
+        sp, _ = chain.stages[sid].process(sc.stamp_ns, sc.ranges, sc.angle_min, sc.angle_increment, i)
+        chain.fuser.add(sp)
+        out.extend(fr.points for fr in chain.fuser.poll())
+    return out
+
+
 def timed(fn, repeat: int) -> float:
     ts = []
     for _ in range(repeat):
@@ -46,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--people", type=int, nargs="+", default=[3, 8, 20, 40, 80])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--frames", type=int, default=64, help="frames in one batch (fusion's CLUSTER_BATCH)")
-    ap.add_argument("--batch-people", type=int, default=3, help="people per frame of the batch")
+    ap.add_argument("--hall-seconds", type=float, default=120.0, help="simulated hall for the batch comparison")
     args = ap.parse_args(argv)
     from sklearn.cluster import MeanShift
     from sklearn.metrics import adjusted_rand_score
@@ -63,16 +81,18 @@ def main(argv: list[str] | None = None) -> int:
         ari = adjusted_rand_score(ref.labels_, labels)
         print(f"{n:>6} {len(pts):>6} {ours * 1e3:8.2f} {sk * 1e3:10.1f} {sk / ours:7.0f}x {ari:6.3f} "
               f"{len(centres):>5}/{len(ref.cluster_centers_):<6}")
-    frames = [busy_frame(args.batch_people, seed) for seed in range(args.frames)]
-    group = np.concatenate([np.full(len(f), i) for i, f in enumerate(frames)])
-    stacked = np.concatenate(frames)
-    one = timed(lambda: [mean_shift(f, h) for f in frames], args.repeat) / len(frames)
-    grouped = timed(lambda: mean_shift_groups(stacked, group, h), args.repeat) / len(frames)
-    _, _, cgroup = mean_shift_groups(stacked, group, h)
-    same = sum(len(mean_shift(f, h)[1]) == int((cgroup == i).sum()) for i, f in enumerate(frames))
-    print(f"{args.frames} frames of {args.batch_people} people ({len(stacked) / len(frames):.0f} points each): "
-          f"one call per frame {one * 1e3:.3f} ms/frame, one grouped call {grouped * 1e3:.3f} ms/frame "
-          f"({one / grouped:.1f}x); same cluster count in {same}/{len(frames)} frames")
+    frames = [f for f in hall_frames(args.hall_seconds) if len(f)]
+    batches = [frames[i:i + args.frames] for i in range(0, len(frames), args.frames)]
+    stacked = [(np.concatenate(b), np.concatenate([np.full(len(f), i) for i, f in enumerate(b)])) for b in batches]
+    one = timed(lambda: [mean_shift(f, h) for f in frames], 1) / len(frames)
+    grouped = timed(lambda: [mean_shift_groups(pts, grp, h) for pts, grp in stacked], 1) / len(frames)
+    same = 0
+    for b, (pts, grp) in zip(batches, stacked, strict=True):
+        cgroup = mean_shift_groups(pts, grp, h)[2]
+        same += sum(len(mean_shift(f, h)[1]) == int((cgroup == i).sum()) for i, f in enumerate(b))
+    print(f"simulated hall, {len(frames)} fused frames ({np.mean([len(f) for f in frames]):.0f} points each): "
+          f"one call per frame {one * 1e3:.3f} ms/frame, grouped calls of {args.frames} frames "
+          f"{grouped * 1e3:.3f} ms/frame ({one / grouped:.1f}x); same cluster count in {same}/{len(frames)} frames")
     return 0
 
 
