@@ -11,6 +11,7 @@ Whitespace separated, N = 721 by default. 0 and the sensor's error codes
 
 from __future__ import annotations
 
+import io
 import math
 import warnings
 from collections.abc import Iterator
@@ -77,7 +78,10 @@ def parse_hokuyo_line(line: str, beams: int, units: str = "auto") -> tuple[int, 
     unit = ("m" if form == "raw" else "mm") if units == "auto" else units
     integers = unit == "mm"
     try:
-        values = np.fromstring(tail, dtype=np.int64 if integers else np.float64, sep=" ")
+        if integers:
+            values = np.fromstring(tail, dtype=np.int64, sep=" ")
+        else:  # loadtxt's C parser reads floats in about half the time of fromstring's
+            values = np.loadtxt(io.StringIO(tail), dtype=np.float64, comments=None, ndmin=1)
     except ValueError:
         values = None
     if values is None or len(values) != beams:
