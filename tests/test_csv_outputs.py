@@ -148,3 +148,20 @@ def test_export_of_a_missing_capture_is_one_line_and_status_2(tmp_path):
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 2
     assert len(res.stderr.strip().splitlines()) == 1 and "nope.mcap" in res.stderr
+
+
+def test_odd_numbers_and_texts_are_written_as_a_csv_reader_expects(tmp_path):
+    """Rows are formatted whole; what one format cannot write is written value by value:
+    NaN and inf as empty fields, a tiny negative as 0.0000 (never -0.0000); texts with a
+    comma or quote are quoted as the csv module quotes them."""
+    with CsvOutputs(tmp_path) as out:
+        out.write(tracks_msg(0, T, [track(1, float("nan"), -0.00001, vx=float("inf")), track(2, 1.0, 2.0)]))
+        out.write(messages.make("event", "events", 0, T, track_id=2, event="enter", x=-0.00004, y=1.0, angle=0.5,
+                                portal='gate "A", north'))
+        out.write(detections_msg(0, T, [{"x": 0.5, "y": -0.0, "score": 0.75}]))
+    tracks = read(tmp_path / "tracks.csv")
+    assert tracks[1] == ["1375192800041", "1", "", "0.0000", "", "-0.2500", "-0.4636", "walk"]
+    assert tracks[2] == ["1375192800041", "2", "1.0000", "2.0000", "0.5000", "-0.2500", "-0.4636", "walk"]
+    assert read(tmp_path / "events.csv")[1] == ["1375192800041", "2", "enter", "0.0000", "1.0000", "0.5000",
+                                                'gate "A", north']
+    assert read(tmp_path / "detections.csv")[1] == ["1375192800041", "0.5000", "0.0000", "0.7500"]

@@ -146,8 +146,6 @@ class BackgroundDetector:
         r = np.asarray(ranges, dtype=np.float32)
         if self.model is None or self._filling is not None or self.bg.update:
             return [self.detect(row, angles) for row in r]  # the model changes from scan to scan
-        if len(self.model.mean) != r.shape[1]:
-            raise ValueError(f"scan has {r.shape[1]} beams, background model {len(self.model.mean)}")
         return [Detection(pts, beams, np.ones(len(pts), dtype=np.float32), labels)
                 for pts, beams, labels in fg.foreground_many(r, angles, self.model.mean, self.model.std, self.params)]
 

@@ -156,21 +156,14 @@ def _split_group(idx: list[int], xy: np.ndarray, max_d: float) -> list[list[int]
     return out
 
 
-def _person(legs: list[Leg], members: list[int], p: ClusterParams, prior: int = -1) -> Person:
+def _person(legs: list[Leg], members: list[int] | tuple[int, ...], p: ClusterParams, prior: int = -1) -> Person:
+    """A person of one leg or two (what _split_group and the priors make)."""
     if len(members) == 1:
         a = legs[members[0]]
         return Person(float(a.x), float(a.y), float(p.one_leg_score * a.score), [(a.x, a.y)], a.sensors, prior)
-    if len(members) == 2:  # the usual person: no generator sums
-        a, b = legs[members[0]], legs[members[1]]
-        return Person(float((a.x + b.x) / 2), float((a.y + b.y) / 2), float(p.two_leg_score * ((a.score + b.score) / 2)),
-                      [(a.x, a.y), (b.x, b.y)], a.sensors | b.sensors, prior)
-    ls = [legs[i] for i in members]
-    m = len(ls)
-    x = sum(lg.x for lg in ls) / m
-    y = sum(lg.y for lg in ls) / m
-    score = p.two_leg_score * (sum(lg.score for lg in ls) / m)
-    sensors = frozenset().union(*[lg.sensors for lg in ls])
-    return Person(float(x), float(y), float(score), [(lg.x, lg.y) for lg in ls], sensors, prior)
+    a, b = (legs[i] for i in members)
+    return Person(float((a.x + b.x) / 2), float((a.y + b.y) / 2), float(p.two_leg_score * ((a.score + b.score) / 2)),
+                  [(a.x, a.y), (b.x, b.y)], a.sensors | b.sensors, prior)
 
 
 def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarray | None = None) -> list[Person]:
@@ -181,51 +174,52 @@ def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarr
     centre is near the prediction, or a single leg near it at a cost `single_leg_cost_m`
     higher (so one person's two legs stay one person); hypotheses are taken greedily,
     cheapest first, each leg and prior once. The legs left over are grouped by the
-    restricted mean shift.
+    restricted mean shift. Without priors this is group_legs_frames of one frame.
     """
     p = p or ClusterParams()
     if not legs:
         return []
+    if priors is None or not len(priors):
+        return group_legs_frames([legs], p)[0]  # the one level-2 path fusion runs
     xyl = [(lg.x, lg.y) for lg in legs]
     people: list[Person] = []
     free = [True] * len(legs)
-    if priors is not None and len(priors):
-        # plain Python: a frame has ~10 legs and ~10 priors, too few for numpy to pay off
-        prl = np.asarray(priors, dtype=np.float64).reshape(-1, 2).tolist()
-        cand: list[tuple[float, int, tuple[int, ...]]] = []
-        gate, single = p.prior_gate_m, p.single_leg_cost_m
-        reach = p.prior_gate_m + 0.5 * p.max_leg_distance_m
-        near: list[list[int]] = [[] for _ in prl]  # per prior, the legs within reach
-        for i, (x, y) in enumerate(xyl):
-            row = [math.hypot(x - px, y - py) for px, py in prl]
-            # a leg may only go to a prior about as near as its nearest one: the middle one of
-            # three people abreast must not take a leg of each neighbour as its "pair"
-            lim = min(row) + p.exclusive_margin_m
-            for k, d in enumerate(row):
-                if d <= lim:
-                    if d <= gate:
-                        cand.append((d + single, k, (i,)))
-                    if d <= reach:
-                        near[k].append(i)
-        for k, idx in enumerate(near):
-            for a in range(len(idx)):
-                for b in range(a + 1, len(idx)):
-                    i, j = idx[a], idx[b]
-                    (xi, yi), (xj, yj) = xyl[i], xyl[j]
-                    if math.hypot(xi - xj, yi - yj) > p.max_leg_distance_m:
-                        continue
-                    c = math.hypot(0.5 * (xi + xj) - prl[k][0], 0.5 * (yi + yj) - prl[k][1])
-                    if c <= p.prior_gate_m:
-                        cand.append((c, k, (i, j)))
-        cand.sort()
-        used_prior: set[int] = set()
-        for _c, k, members in cand:
-            if k in used_prior or not all(free[i] for i in members):
-                continue
-            used_prior.add(k)
-            for i in members:
-                free[i] = False
-            people.append(_person(legs, list(members), p, prior=k))
+    # plain Python: a frame has ~10 legs and ~10 priors, too few for numpy to pay off
+    prl = np.asarray(priors, dtype=np.float64).reshape(-1, 2).tolist()
+    cand: list[tuple[float, int, tuple[int, ...]]] = []
+    gate, single = p.prior_gate_m, p.single_leg_cost_m
+    reach = p.prior_gate_m + 0.5 * p.max_leg_distance_m
+    near: list[list[int]] = [[] for _ in prl]  # per prior, the legs within reach
+    for i, (x, y) in enumerate(xyl):
+        row = [math.hypot(x - px, y - py) for px, py in prl]
+        # a leg may only go to a prior about as near as its nearest one: the middle one of
+        # three people abreast must not take a leg of each neighbour as its "pair"
+        lim = min(row) + p.exclusive_margin_m
+        for k, d in enumerate(row):
+            if d <= lim:
+                if d <= gate:
+                    cand.append((d + single, k, (i,)))
+                if d <= reach:
+                    near[k].append(i)
+    for k, idx in enumerate(near):
+        for a in range(len(idx)):
+            for b in range(a + 1, len(idx)):
+                i, j = idx[a], idx[b]
+                (xi, yi), (xj, yj) = xyl[i], xyl[j]
+                if math.hypot(xi - xj, yi - yj) > p.max_leg_distance_m:
+                    continue
+                c = math.hypot(0.5 * (xi + xj) - prl[k][0], 0.5 * (yi + yj) - prl[k][1])
+                if c <= p.prior_gate_m:
+                    cand.append((c, k, (i, j)))
+    cand.sort()
+    used_prior: set[int] = set()
+    for _c, k, members in cand:
+        if k in used_prior or not all(free[i] for i in members):
+            continue
+        used_prior.add(k)
+        for i in members:
+            free[i] = False
+        people.append(_person(legs, members, p, prior=k))
     rest = [i for i, f in enumerate(free) if f]
     if rest:
         xy = np.array(xyl)

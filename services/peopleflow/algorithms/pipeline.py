@@ -112,28 +112,21 @@ class SensorStage:
         angles = self.angles(angle_min, angle_increment, ranges.shape[1])
         dets = detect_many(self.detector, ranges, angles)
         bins, bin_inc = FreeSpace.bin_ranges(ranges, angle_increment)
+        times = [self.t_ref(s) for s in stamps_ns]
+        poses = [self.pose_at(t) for t in times] if self.mobile else [self.pose_at(0)] * len(dets)
         if self.mobile:
-            poses = [self.pose_at(self.t_ref(t)) for t in stamps_ns]
-        else:  # one pose for the whole stack: transform all points at once
-            poses = [(self.cal.x, self.cal.y, self.cal.yaw)] * len(dets)
-            sizes = [len(d) for d in dets]
-            if sum(sizes):
-                site = np.split(apply_pose(np.concatenate([d.points for d in dets]), *poses[0]), np.cumsum(sizes)[:-1])
-            else:
-                site = [np.zeros((0, 2))] * len(dets)
+            site = [apply_pose(d.points, *pose) if pose is not None and len(d) else np.zeros((0, 2))
+                    for d, pose in zip(dets, poses, strict=True)]
+        else:  # one pose for the whole stack: all points in one transform
+            sizes = np.cumsum([len(d) for d in dets])[:-1]
+            site = np.split(apply_pose(np.concatenate([d.points for d in dets]), *poses[0]), sizes)
         out = []
-        for i, det in enumerate(dets):
-            t = self.t_ref(stamps_ns[i])
-            pose = poses[i]
+        for i, (det, pose) in enumerate(zip(dets, poses, strict=True)):
             if pose is None:  # a mobile sensor before its first odometry: nowhere to put the points
-                out.append((SensorPoints(self.id, t, seqs[i], np.zeros((0, 2)), np.zeros(0, np.float32)), det))
+                out.append((SensorPoints(self.id, times[i], seqs[i], np.zeros((0, 2)), np.zeros(0, np.float32)), det))
                 continue
-            if self.mobile:
-                pts = apply_pose(det.points, *pose) if len(det) else np.zeros((0, 2))
-            else:
-                pts = site[i]
             free = FreeSpace(pose[0], pose[1], pose[2], angle_min, bin_inc, bins[i], self.id) if det.ready else None
-            out.append((SensorPoints(self.id, t, seqs[i], pts, det.scores, free), det))
+            out.append((SensorPoints(self.id, times[i], seqs[i], site[i], det.scores, free), det))
         return out
 
 

@@ -38,18 +38,28 @@ def t_ms(stamp_ns: int) -> str:
     return f"{sign}{ms}.{rem:06d}".rstrip("0")
 
 
-_NEG_ZERO = {d: "-0." + "0" * d for d in range(10)}
-
-
-def _num(v: Any, digits: int = 4) -> str:
-    """A number with `digits` decimals; "" for None, NaN and inf; never "-0.0000"."""
+def _num(v: Any) -> str:
+    """A number to 4 decimals; "" for None, NaN and inf; never "-0.0000"."""
     if v is None:
         return ""
     f = float(v)
     if not -math.inf < f < math.inf:
         return ""
-    s = "%.*f" % (digits, f)  # noqa: UP031 (a third faster than an f-string with a nested spec; runs per value)
-    return s[1:] if s[0] == "-" and s == _NEG_ZERO.get(digits) else s
+    s = "%.4f" % f  # noqa: UP031 (faster than an f-string; runs per value)
+    return "0.0000" if s == "-0.0000" else s
+
+
+_FORMATS = {n: ",".join(["%.4f"] * n) for n in range(1, 8)}
+
+
+def _nums(*vs: float) -> str:
+    """Several numbers as _num writes them, joined by commas: one format call for the
+    usual case (all finite, no negative zero), value by value otherwise. Runs per row."""
+    line = _FORMATS[len(vs)] % vs
+    total = sum(vs)
+    if total - total != 0 or "-0.0000" in line:  # a value not finite (NaN - NaN is NaN), or a -0
+        return ",".join(_num(v) for v in vs)
+    return line
 
 
 def _opt(d: dict[str, Any], key: str) -> str:
@@ -68,14 +78,8 @@ def tracks_rows(msg: dict[str, Any], mobile: bool = False) -> list[str]:
     t = t_ms(msg["stamp_ns"])
     rows = []
     for tr in msg["tracks"]:
-        x, y, vx, vy, h = float(tr["x"]), float(tr["y"]), float(tr["vx"]), float(tr["vy"]), float(tr["heading"])
-        tid, state = int(tr["id"]), _field(str(tr["state"]))
-        # one format for the whole line (runs per track and frame); the general path for
-        # what it cannot write as _num does (non-finite values, a negative zero)
-        line = "%s,%d,%.4f,%.4f,%.4f,%.4f,%.4f,%s" % (t, tid, x, y, vx, vy, h, state)  # noqa: UP031
-        v = x + y + vx + vy + h
-        if v - v != 0 or "-0.0000" in line:  # some value not finite (NaN - NaN is NaN), or a -0
-            line = ",".join([t, str(tid), _num(x), _num(y), _num(vx), _num(vy), _num(h), state])
+        nums = _nums(float(tr["x"]), float(tr["y"]), float(tr["vx"]), float(tr["vy"]), float(tr["heading"]))
+        line = f"{t},{int(tr['id'])},{nums},{_field(str(tr['state']))}"
         if mobile:
             line += f",{_opt(tr, 'sx')},{_opt(tr, 'sy')}"
         rows.append(line)
@@ -85,8 +89,8 @@ def tracks_rows(msg: dict[str, Any], mobile: bool = False) -> list[str]:
 def event_rows(msg: dict[str, Any], mobile: bool = False) -> list[str]:
     """The line of an `event` message (portal empty for walk / stop)."""
     portal = msg.get("portal") or ""
-    return [",".join([t_ms(msg["stamp_ns"]), str(int(msg["track_id"])), _field(str(msg["event"])), _num(msg["x"]),
-                      _num(msg["y"]), _num(msg["angle"]), _field(str(portal))])]
+    nums = _nums(float(msg["x"]), float(msg["y"]), float(msg["angle"]))
+    return [f"{t_ms(msg['stamp_ns'])},{int(msg['track_id'])},{_field(str(msg['event']))},{nums},{_field(str(portal))}"]
 
 
 def detections_rows(msg: dict[str, Any], mobile: bool = False) -> list[str]:
@@ -94,11 +98,7 @@ def detections_rows(msg: dict[str, Any], mobile: bool = False) -> list[str]:
     t = t_ms(msg["stamp_ns"])
     rows = []
     for d in msg["detections"]:
-        x, y, sc = float(d["x"]), float(d["y"]), float(d["score"])
-        line = "%s,%.4f,%.4f,%.4f" % (t, x, y, sc)  # noqa: UP031
-        v = x + y + sc
-        if v - v != 0 or "-0.0000" in line:
-            line = ",".join([t, _num(x), _num(y), _num(sc)])
+        line = f"{t},{_nums(float(d['x']), float(d['y']), float(d['score']))}"
         if mobile:
             line += f",{_opt(d, 'sx')},{_opt(d, 'sy')}"
         rows.append(line)

@@ -206,8 +206,8 @@ def scene_update_json(tracks: list[dict[str, Any]], stamp_ns: int, frame_id: str
 
     Formatted as text, not through json.dumps of nested dicts (10x faster; it runs per fused frame).
     """
-    ns = max(0, int(stamp_ns))
-    ts = '{"sec":%d,"nsec":%d}' % divmod(ns, 1_000_000_000)  # noqa: UP031 (JSON braces read better with %)
+    t = _time(stamp_ns)
+    ts = '{"sec":%d,"nsec":%d}' % (t["sec"], t["nsec"])  # noqa: UP031 (JSON braces read better with %)
     fid = json.dumps(frame_id)
     ents = []
     for tr in tracks:

@@ -255,7 +255,7 @@ async def _serve(site: Site, name: str, main: ServiceMain, options: ServiceOptio
 
 def run_service(site: Site, name: str, main: ServiceMain, options: ServiceOptions | None = None) -> int:
     # What is alive now (modules, numpy, zenoh: ~10^5 objects) lives as long as the process:
-    # out of the collector's sight, a full collection only walks what the service made since
+    # out of the collector's sight, a full collection walks only what the service makes after
     gc.freeze()
     return asyncio.run(_serve(site, name, main, options or ServiceOptions()))
 

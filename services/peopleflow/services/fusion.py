@@ -240,31 +240,31 @@ async def main(ctx: ServiceContext) -> int:
                     fuser.add(sp, wall())
                     last_scan_seq[sensor] = int(msg["seq"])
                     ctx.count("scans")
-                decoded = []
-            for msg in decoded:
-                if what == "odom":
-                    st = stages[sensor]
-                    if st.odom is not None:
-                        st.odom.add(st.t_ref(int(msg["stamp_ns"])), float(msg["x"]), float(msg["y"]), float(msg["yaw"]))
-                    last_odom_seq[sensor] = int(msg["seq"])
-                    ctx.consumed(graph.odom_stream(sensor), int(msg["seq"]))
-                elif what == "calibration" and msg.get("kind") == "calibration":
-                    for sid, c in msg.get("sensors", {}).items():
-                        if sid in stages:
-                            stages[sid].cal = SensorCal(float(c["x"]), float(c["y"]), float(c["yaw"]),
-                                                        float(c.get("time_offset_ms", 0.0)))
-                elif what == "tracks" and msg.get("kind") == "tracks":
-                    trs = msg.get("tracks", [])
-                    motion = (int(msg["stamp_ns"]), np.array([[t["x"], t["y"]] for t in trs]).reshape(-1, 2),
-                              np.array([[t["vx"], t["vy"]] for t in trs]).reshape(-1, 2))
-                elif what == "end" and msg.get("kind") == "end":
-                    src, stream = msg.get("source"), msg.get("stream", "")
-                    if src in stages and stream == graph.scan_stream(src):
-                        if int(msg.get("last_seq", -1)) > last_scan_seq.get(src, -1):
-                            # the end overtook scans still in flight: note it, end once they are in
-                            fuser_end_pending[src] = int(msg["last_seq"])
-                        else:
-                            fuser.end(src)
+            else:
+                for msg in decoded:
+                    if what == "odom":
+                        st = stages[sensor]
+                        if st.odom is not None:
+                            st.odom.add(st.t_ref(int(msg["stamp_ns"])), float(msg["x"]), float(msg["y"]), float(msg["yaw"]))
+                        last_odom_seq[sensor] = int(msg["seq"])
+                        ctx.consumed(graph.odom_stream(sensor), int(msg["seq"]))
+                    elif what == "calibration" and msg.get("kind") == "calibration":
+                        for sid, c in msg.get("sensors", {}).items():
+                            if sid in stages:
+                                stages[sid].cal = SensorCal(float(c["x"]), float(c["y"]), float(c["yaw"]),
+                                                            float(c.get("time_offset_ms", 0.0)))
+                    elif what == "tracks" and msg.get("kind") == "tracks":
+                        trs = msg.get("tracks", [])
+                        motion = (int(msg["stamp_ns"]), np.array([[t["x"], t["y"]] for t in trs]).reshape(-1, 2),
+                                  np.array([[t["vx"], t["vy"]] for t in trs]).reshape(-1, 2))
+                    elif what == "end" and msg.get("kind") == "end":
+                        src, stream = msg.get("source"), msg.get("stream", "")
+                        if src in stages and stream == graph.scan_stream(src):
+                            if int(msg.get("last_seq", -1)) > last_scan_seq.get(src, -1):
+                                # the end overtook scans still in flight: note it, end once they are in
+                                fuser_end_pending[src] = int(msg["last_seq"])
+                            else:
+                                fuser.end(src)
             for src, last in list(fuser_end_pending.items()):
                 if last_scan_seq.get(src, -1) >= last:
                     fuser.end(src)
