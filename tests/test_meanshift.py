@@ -1,4 +1,4 @@
-"""Vectorised mean shift: same clusters as scikit-learn, much faster; people clustering."""
+"""Mean shift: same clusters as scikit-learn, much faster; frames batched; people clustering."""
 
 from __future__ import annotations
 
@@ -108,14 +108,32 @@ def test_frames_clustered_together_come_out_as_each_alone():
     assert [len(q) for q in people] == [3, 8, 0, 12]  # every person of the synthetic frames
 
 
-def test_grouped_mean_shift_agrees_with_the_exact_one():
+def test_grouped_mean_shift_agrees_with_sklearn_frame_by_frame():
+    """Each group of one call is clustered as scikit-learn clusters that frame alone, in
+    whatever order the groups' points come (fusion's are sorted, a caller's need not be)."""
+    sklearn = pytest.importorskip("sklearn.cluster")
     from sklearn.metrics import adjusted_rand_score
 
     from peopleflow.algorithms.meanshift import mean_shift_groups
 
-    for seed in range(5):
-        pts = busy_frame(seed, 6)
-        exact_labels, exact_centres = mean_shift(pts, 0.15)  # dense path: every seed sees every point
-        labels, centres, _ = mean_shift_groups(pts, None, 0.15)
-        assert len(centres) == len(exact_centres)
-        assert adjusted_rand_score(exact_labels, labels) == 1.0
+    frames = [busy_frame(seed, 6) for seed in range(5)]
+    group = np.concatenate([np.full(len(f), i) for i, f in enumerate(frames)])
+    shuffle = np.random.default_rng(0).permutation(len(group))
+    pts = np.concatenate(frames)
+    labels, centres, cgroup = mean_shift_groups(pts[shuffle], group[shuffle], 0.15)
+    back = np.empty_like(labels)
+    back[shuffle] = labels
+    at = 0
+    for i, f in enumerate(frames):
+        ref = sklearn.MeanShift(bandwidth=0.15).fit(f)
+        mine = back[at:at + len(f)]
+        assert set(mine.tolist()) <= set(np.flatnonzero(cgroup == i).tolist())
+        assert np.count_nonzero(cgroup == i) == len(ref.cluster_centers_)
+        assert adjusted_rand_score(ref.labels_, mine) == 1.0
+        at += len(f)
+
+
+def test_weights_pull_the_mode():
+    # two points within the bandwidth: the mode is their weighted mean
+    labels, centres = mean_shift(np.array([[0.0, 0.0], [0.1, 0.0]]), 0.5, weights=np.array([3.0, 1.0]))
+    assert labels.tolist() == [0, 0] and np.allclose(centres, [[0.025, 0.0]])

@@ -1,12 +1,12 @@
-"""Mean shift on a busy frame: peopleflow's vectorised version against scikit-learn's.
+"""Mean shift on a busy frame: peopleflow's compiled version against scikit-learn's.
 
     .venv/bin/python tools/bench_meanshift.py [--people 40 60 80] [--repeat 5]
 
 Builds fused frames like a busy hall (N people, two legs each, 4-25 points per leg),
 clusters them with the leg bandwidth, and prints the median time of each, the speed-up,
 and the agreement (adjusted Rand index, cluster counts), against the 40 ms frame
-period of a 25 Hz SICK. 3 and 8 people (~100-250 points: the simulated hall's frames
-hold ~50) take the dense path (meanshift.DENSE_MAX), the busier ones the pair list.
+period of a 25 Hz SICK (the simulated hall's frames hold ~50 points, 3 people ~100).
+The kernel is loaded (or compiled) before anything is timed.
 
 Then the --fast case, on the fused frames of --hall-seconds of the simulated hall (two
 sensors, the real detectors and fusion): one mean_shift call per frame against one
@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from peopleflow.algorithms.meanshift import mean_shift, mean_shift_groups
+from peopleflow.algorithms.meanshift import mean_shift, mean_shift_groups, warm_up
 from peopleflow.algorithms.people import ClusterParams
 
 
@@ -70,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     from sklearn.metrics import adjusted_rand_score
 
     h = ClusterParams().leg_bandwidth_m
+    t = time.perf_counter()
+    warm_up()
+    print(f"kernel loaded (compiled the first time on a machine) in {time.perf_counter() - t:.2f} s")
     print(f"bandwidth {h} m; frame period 40 ms (SICK at 25 Hz)")
     print(f"{'people':>6} {'points':>6} {'ours ms':>8} {'sklearn ms':>10} {'speed-up':>8} {'ARI':>6} {'clusters':>12}")
     for n in args.people:
