@@ -18,6 +18,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from .meanshift import mean_shift, mean_shift_groups
@@ -161,7 +162,7 @@ def _person(legs: list[Leg], members: list[int] | tuple[int, ...], p: ClusterPar
     if len(members) == 1:
         a = legs[members[0]]
         return Person(float(a.x), float(a.y), float(p.one_leg_score * a.score), [(a.x, a.y)], a.sensors, prior)
-    a, b = (legs[i] for i in members)
+    a, b = legs[members[0]], legs[members[1]]
     return Person(float((a.x + b.x) / 2), float((a.y + b.y) / 2), float(p.two_leg_score * ((a.score + b.score) / 2)),
                   [(a.x, a.y), (b.x, b.y)], a.sensors | b.sensors, prior)
 
@@ -181,51 +182,78 @@ def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarr
         return []
     if priors is None or not len(priors):
         return group_legs_frames([legs], p)[0]  # the one level-2 path fusion runs
-    xyl = [(lg.x, lg.y) for lg in legs]
-    people: list[Person] = []
-    free = [True] * len(legs)
-    # plain Python: a frame has ~10 legs and ~10 priors, too few for numpy to pay off
-    prl = np.asarray(priors, dtype=np.float64).reshape(-1, 2).tolist()
-    cand: list[tuple[float, int, tuple[int, ...]]] = []
-    gate, single = p.prior_gate_m, p.single_leg_cost_m
-    reach = p.prior_gate_m + 0.5 * p.max_leg_distance_m
-    near: list[list[int]] = [[] for _ in prl]  # per prior, the legs within reach
-    for i, (x, y) in enumerate(xyl):
-        row = [math.hypot(x - px, y - py) for px, py in prl]
-        # a leg may only go to a prior about as near as its nearest one: the middle one of
-        # three people abreast must not take a leg of each neighbour as its "pair"
-        lim = min(row) + p.exclusive_margin_m
-        for k, d in enumerate(row):
-            if d <= lim:
-                if d <= gate:
-                    cand.append((d + single, k, (i,)))
-                if d <= reach:
-                    near[k].append(i)
-    for k, idx in enumerate(near):
-        for a in range(len(idx)):
-            for b in range(a + 1, len(idx)):
-                i, j = idx[a], idx[b]
-                (xi, yi), (xj, yj) = xyl[i], xyl[j]
-                if math.hypot(xi - xj, yi - yj) > p.max_leg_distance_m:
-                    continue
-                c = math.hypot(0.5 * (xi + xj) - prl[k][0], 0.5 * (yi + yj) - prl[k][1])
-                if c <= p.prior_gate_m:
-                    cand.append((c, k, (i, j)))
-    cand.sort()
-    used_prior: set[int] = set()
-    for _c, k, members in cand:
-        if k in used_prior or not all(free[i] for i in members):
-            continue
-        used_prior.add(k)
-        for i in members:
-            free[i] = False
-        people.append(_person(legs, members, p, prior=k))
-    rest = [i for i, f in enumerate(free) if f]
+    xy = np.array([v for lg in legs for v in (lg.x, lg.y)], dtype=np.float64).reshape(-1, 2)
+    taken_k, taken_i, taken_j, free = _match_priors(
+        xy, np.ascontiguousarray(priors, dtype=np.float64).reshape(-1, 2), p.prior_gate_m, p.single_leg_cost_m,
+        p.exclusive_margin_m, p.max_leg_distance_m)
+    people = [_person(legs, (i,) if j < 0 else (i, j), p, prior=k)
+              for k, i, j in zip(taken_k.tolist(), taken_i.tolist(), taken_j.tolist(), strict=True)]
+    rest = [i for i, f in enumerate(free.tolist()) if f]
     if rest:
-        xy = np.array(xyl)
         labels, _ = mean_shift(xy[rest], p.person_bandwidth_m)
         people.extend(_people_of_modes(legs, rest, labels.tolist(), xy, p))
     return people
+
+
+@numba.njit(cache=True, nogil=True)
+def _match_priors(xy, priors, gate, single, margin, max_leg):  # pragma: no cover - compiled
+    """The prior step of group_legs: (prior, leg, other leg or -1) of each hypothesis taken, in
+    the order taken, and the mask of the legs left free.
+
+    A leg may only go to a prior about as near as its nearest one (within `margin`): the
+    middle one of three people abreast must not take a leg of each neighbour as its pair.
+    """
+    n, m = xy.shape[0], priors.shape[0]
+    reach = gate + 0.5 * max_leg
+    d = np.empty((n, m))
+    ok = np.zeros((n, m), dtype=np.bool_)  # leg i may go to prior k
+    cap = n * m + m * (n * (n - 1)) // 2  # every single leg and every pair, for every prior
+    c_cost, c_k, c_i, c_j = np.empty(cap), np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.int64)
+    nc = 0
+    for i in range(n):
+        lim = np.inf
+        for k in range(m):
+            d[i, k] = math.hypot(xy[i, 0] - priors[k, 0], xy[i, 1] - priors[k, 1])
+            lim = min(lim, d[i, k])
+        lim += margin
+        for k in range(m):
+            if d[i, k] <= lim:
+                if d[i, k] <= gate:
+                    c_cost[nc], c_k[nc], c_i[nc], c_j[nc] = d[i, k] + single, k, i, -1
+                    nc += 1
+                ok[i, k] = d[i, k] <= reach
+    for k in range(m):
+        for i in range(n):
+            if not ok[i, k]:
+                continue
+            for j in range(i + 1, n):
+                if not ok[j, k] or math.hypot(xy[i, 0] - xy[j, 0], xy[i, 1] - xy[j, 1]) > max_leg:
+                    continue
+                c = math.hypot(0.5 * (xy[i, 0] + xy[j, 0]) - priors[k, 0], 0.5 * (xy[i, 1] + xy[j, 1]) - priors[k, 1])
+                if c <= gate:
+                    c_cost[nc], c_k[nc], c_i[nc], c_j[nc] = c, k, i, j
+                    nc += 1
+    c_cost, c_k, c_i, c_j = c_cost[:nc], c_k[:nc], c_i[:nc], c_j[:nc]
+    # cheapest first; ties by prior, then a single leg before a pair, then by the legs
+    o = np.argsort(c_j, kind="mergesort")
+    o = o[np.argsort(c_i[o], kind="mergesort")]
+    o = o[np.argsort(c_k[o], kind="mergesort")]
+    o = o[np.argsort(c_cost[o], kind="mergesort")]
+    free = np.ones(n, dtype=np.bool_)
+    used = np.zeros(m, dtype=np.bool_)
+    tk, ti, tj = np.empty(m, np.int64), np.empty(m, np.int64), np.empty(m, np.int64)
+    nt = 0
+    for q in o:
+        k, i, j = c_k[q], c_i[q], c_j[q]
+        if used[k] or not free[i] or (j >= 0 and not free[j]):
+            continue
+        used[k] = True
+        free[i] = False
+        if j >= 0:
+            free[j] = False
+        tk[nt], ti[nt], tj[nt] = k, i, j
+        nt += 1
+    return tk[:nt], ti[:nt], tj[:nt], free
 
 
 def group_legs_frames(legs: Sequence[list[Leg]], p: ClusterParams | None = None) -> list[list[Person]]:

@@ -284,21 +284,37 @@ class Tracker:
             a = p.heading_smooth if tr.state == "stop" else max(p.heading_smooth, 0.5)
             tr.heading = _wrap(tr.heading + a * _wrap(meas - tr.heading))
 
-    def _assign(self, tracks: list[_Track], dets: list[Person], det_idx: list[int], gates: np.ndarray, prior_bonus: bool) -> list[tuple[int, int]]:
+    def _assign(self, tracks: list[_Track], dets: list[Person], det_idx: list[int], gates: list[float], prior_bonus: bool) -> list[tuple[int, int]]:
         if not tracks or not det_idx:
             return []
-        pred = np.array([tr.x[:2] for tr in tracks])
-        dxy = np.array([[dets[j].x, dets[j].y] for j in det_idx])
-        cost = np.hypot(*(pred[:, None, :] - dxy[None, :, :]).transpose(2, 0, 1))
-        if prior_bonus:
-            ids = {tr.id: i for i, tr in enumerate(tracks)}
-            for jj, j in enumerate(det_idx):
-                i = ids.get(dets[j].prior, None)
-                if i is not None:
-                    cost[i, jj] *= 0.5
-        c = np.where(cost <= gates[:, None], cost, BIG)
-        rows, cols = linear_sum_assignment(c)
-        return [(int(r), det_idx[int(k)]) for r, k in zip(rows, cols, strict=True) if c[r, k] < BIG]
+        # plain Python: a frame has a handful of tracks and detections
+        dxy = [(dets[j].x, dets[j].y, dets[j].prior if prior_bonus else -1) for j in det_idx]
+        cost = []
+        pairs = []  # the (row, column) pairs inside the gate
+        for i, tr in enumerate(tracks):
+            px, py = tr.x[0], tr.x[1]
+            g, tid = gates[i], tr.id
+            row = []
+            for jj, (x, y, prior) in enumerate(dxy):
+                c = math.hypot(px - x, py - y)
+                if prior == tid:
+                    c *= 0.5
+                if c <= g:
+                    pairs.append((i, jj))
+                else:
+                    c = BIG
+                row.append(c)
+            cost.append(row)
+        if not pairs:
+            return []
+        rows = {i for i, _ in pairs}
+        cols = {jj for _, jj in pairs}
+        if len(rows) == len(pairs) == len(cols):
+            # no two gated pairs share a track or a detection: the optimal assignment takes
+            # them all (any other leaves one unmatched, and BIG outweighs every gated cost)
+            return [(i, det_idx[jj]) for i, jj in pairs]
+        r, k = linear_sum_assignment(np.array(cost))
+        return [(int(a), det_idx[int(b)]) for a, b in zip(r, k, strict=True) if cost[a][b] < BIG]
 
     def step(self, t_ns: int, people: list[Person], visible: Callable[[np.ndarray], np.ndarray] | None = None) -> tuple[list[TrackOut], list[TrackOut]]:
         """Advance to a frame; returns (reported confirmed tracks, tracks deleted now).
@@ -326,7 +342,7 @@ class Tracker:
                         d.prior = priors[d.prior].id
         # stage 1: recently seen tracks
         recent = [tr for tr in self.tracks if tr.unseen(t) <= p.recent_s + dt]
-        gates = np.array([p.gate_m for _ in recent])
+        gates = [p.gate_m] * len(recent)
         matches = self._assign(recent, dets, list(range(len(dets))), gates, True)
         used = set()
         for i, j in matches:
@@ -335,7 +351,7 @@ class Tracker:
         # stage 2: coasting tracks, gap closing with a gate growing with the time unseen
         coasting = [tr for tr in self.tracks if not tr.seen_now]
         left = [j for j in range(len(dets)) if j not in used]
-        gates = np.array([min(p.gate_m + p.gate_growth_mps * tr.unseen(t), p.max_gate_m) for tr in coasting])
+        gates = [min(p.gate_m + p.gate_growth_mps * tr.unseen(t), p.max_gate_m) for tr in coasting]
         for i, j in self._assign(coasting, dets, left, gates, False):
             self._hit(coasting[i], dets[j], t)
             used.add(j)
