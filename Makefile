@@ -5,10 +5,10 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install demo test test-fast lint bench clean
 
-# numba compiles the mean shift kernel once per machine (about 7 s) and caches it; doing
+# numba compiles the clustering kernels once per machine (about 20 s) and caches it; doing
 # it here keeps that off the first frame of the first run and out of timed tests.
 install: $(STAMP)
-	$(VENV)/bin/python -c 'from peopleflow.algorithms.meanshift import warm_up; warm_up()'
+	$(VENV)/bin/python -c 'from peopleflow.algorithms.people import warm_up; warm_up()'
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)

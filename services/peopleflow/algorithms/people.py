@@ -104,61 +104,134 @@ def cluster_legs_frames(
     return out
 
 
-def _split_group(idx: list[int], xy: np.ndarray, max_d: float) -> list[list[int]]:
-    """At most two legs per person: the pairing with the most pairs, then the least total
-    leg distance (exhaustive for the small groups a mode gathers; greedy beyond 8 legs)."""
-    if len(idx) == 1:
-        return [idx]
-    if len(idx) == 2:
-        a, b = idx
-        return [idx] if math.hypot(xy[a, 0] - xy[b, 0], xy[a, 1] - xy[b, 1]) <= max_d else [[a], [b]]
-    n = len(idx)
-    if n <= 8:
-        # plain Python: a mode gathers a handful of legs
-        sub = xy[idx].tolist()
-        d = [[math.hypot(ax - bx, ay - by) for bx, by in sub] for ax, ay in sub]
-        best: tuple[int, float, list[tuple[int, int]]] = (0, 0.0, [])
+@numba.njit(cache=True, nogil=True)
+def _best_pairing(d, max_d, pi, pj):  # pragma: no cover - compiled
+    """The best pairing of m <= 8 legs (distances d): the most pairs of legs at most max_d
+    apart, then the least total leg distance. Writes the pairs to pi, pj; returns their count.
 
-        def search(rest: tuple[int, ...], pairs: list[tuple[int, int]], cost: float) -> None:
-            nonlocal best
-            bound = len(pairs) + len(rest) // 2
-            if bound < best[0] or (bound == best[0] and cost >= best[1]):
-                return  # cannot beat the best: not more pairs, and distances only add
-            if not rest:
-                if len(pairs) > best[0] or (len(pairs) == best[0] and cost < best[1]):
-                    best = (len(pairs), cost, list(pairs))
-                return
-            i, others = rest[0], rest[1:]
-            search(others, pairs, cost)  # i stays alone
-            di = d[i]
-            for j in others:
-                if di[j] <= max_d:
-                    search(tuple(k for k in others if k != j), [*pairs, (i, j)], cost + di[j])
+    Depth first, lowest free leg first (alone, then with each later leg in turn), kept on
+    a strict improvement, a branch cut when it cannot beat the best. An explicit stack, not
+    recursion: numba's disk cache does not hold recursive functions.
+    """
+    m = d.shape[0]
+    rest = np.zeros(m + 2, np.int64)  # per depth: the free legs (bit set)
+    npairs = np.zeros(m + 2, np.int64)
+    cost = np.zeros(m + 2)
+    leg = np.zeros(m + 2, np.int64)  # the leg this depth places
+    nxt = np.zeros(m + 2, np.int64)  # 0: not entered yet; else the next partner to try
+    cur_i = np.empty(m // 2 + 1, np.int64)
+    cur_j = np.empty(m // 2 + 1, np.int64)
+    best_n, best_cost = 0, 0.0
+    rest[0] = (1 << m) - 1
+    top = 0
+    while top >= 0:
+        r = rest[top]
+        if nxt[top] == 0:
+            left = 0
+            b = r
+            while b:
+                left += b & 1
+                b >>= 1
+            bound = npairs[top] + left // 2
+            if bound < best_n or (bound == best_n and cost[top] >= best_cost):
+                top -= 1  # cannot beat the best: not more pairs, and distances only add
+                continue
+            if r == 0:
+                best_n, best_cost = npairs[top], cost[top]
+                pi[:best_n] = cur_i[:best_n]
+                pj[:best_n] = cur_j[:best_n]
+                top -= 1
+                continue
+            i = 0
+            while not (r >> i) & 1:
+                i += 1
+            leg[top], nxt[top] = i, i + 1
+            # first the leg alone
+            rest[top + 1], npairs[top + 1], cost[top + 1], nxt[top + 1] = r & ~(1 << i), npairs[top], cost[top], 0
+            top += 1
+            continue
+        i = leg[top]
+        others = r & ~(1 << i)
+        j = nxt[top]
+        while j < m and not ((others >> j) & 1 and d[i, j] <= max_d):
+            j += 1
+        if j >= m:
+            top -= 1
+            continue
+        nxt[top] = j + 1
+        k = npairs[top]
+        cur_i[k], cur_j[k] = i, j
+        rest[top + 1], npairs[top + 1], cost[top + 1], nxt[top + 1] = others & ~(1 << j), k + 1, cost[top] + d[i, j], 0
+        top += 1
+    return best_n
 
-        search(tuple(range(n)), [], 0.0)
-        chosen = best[2]
-    else:
-        sub = xy[idx]
-        d = np.hypot(*(sub[:, None, :] - sub[None, :, :]).transpose(2, 0, 1))
-        iu, ju = np.triu_indices(n, 1)
-        order = np.argsort(d[iu, ju], kind="stable")
-        taken = np.zeros(n, dtype=bool)
-        chosen = []
-        for o in order:
-            i, j = int(iu[o]), int(ju[o])
-            if d[i, j] > max_d:
-                break
-            if not taken[i] and not taken[j]:
-                taken[i] = taken[j] = True
-                chosen.append((i, j))
-    used = {k for pr in chosen for k in pr}
-    out = [[idx[i], idx[j]] for i, j in chosen]
-    out.extend([[idx[i]] for i in range(n) if i not in used])
-    return out
+
+@numba.njit(cache=True, nogil=True)
+def _split_modes(xy, labels, max_d):  # pragma: no cover - compiled
+    """The restricted part of level 2: the legs of each mode (labels) split into people of
+    one or two legs. Returns (a, b) leg indices per person, b = -1 for one leg, by mode
+    (ascending label), in each mode its pairs first, then its lone legs.
+
+    A mode's pairing: the most pairs (legs at most max_d apart), then the least total leg
+    distance; exhaustive for the handful of legs a mode gathers, greedy (nearest pairs
+    first) beyond 8 legs."""
+    n = xy.shape[0]
+    order = np.argsort(labels, kind="mergesort")
+    out_a = np.empty(n, np.int64)
+    out_b = np.empty(n, np.int64)
+    k = 0
+    g0 = 0
+    while g0 < n:
+        g1 = g0
+        while g1 < n and labels[order[g1]] == labels[order[g0]]:
+            g1 += 1
+        idx = order[g0:g1]
+        m = g1 - g0
+        d = np.empty((m, m))
+        for i in range(m):
+            for j in range(m):
+                d[i, j] = math.hypot(xy[idx[i], 0] - xy[idx[j], 0], xy[idx[i], 1] - xy[idx[j], 1])
+        pi = np.empty(m // 2 + 1, np.int64)
+        pj = np.empty(m // 2 + 1, np.int64)
+        npairs = 0
+        if m == 2:
+            if d[0, 1] <= max_d:
+                pi[0], pj[0] = 0, 1
+                npairs = 1
+        elif 2 < m <= 8:
+            npairs = _best_pairing(d, max_d, pi, pj)
+        elif m > 8:
+            cand = np.empty(m * (m - 1) // 2)
+            ci = np.empty(m * (m - 1) // 2, np.int64)
+            cj = np.empty(m * (m - 1) // 2, np.int64)
+            c = 0
+            for i in range(m):
+                for j in range(i + 1, m):
+                    cand[c], ci[c], cj[c] = d[i, j], i, j
+                    c += 1
+            taken = np.zeros(m, np.bool_)
+            for o in np.argsort(cand, kind="mergesort"):
+                if cand[o] > max_d:
+                    break
+                if not taken[ci[o]] and not taken[cj[o]]:
+                    taken[ci[o]] = taken[cj[o]] = True
+                    pi[npairs], pj[npairs] = ci[o], cj[o]
+                    npairs += 1
+        used = np.zeros(m, np.bool_)
+        for q in range(npairs):
+            out_a[k], out_b[k] = idx[pi[q]], idx[pj[q]]
+            used[pi[q]] = used[pj[q]] = True
+            k += 1
+        for i in range(m):
+            if not used[i]:
+                out_a[k], out_b[k] = idx[i], -1
+                k += 1
+        g0 = g1
+    return out_a[:k], out_b[:k]
 
 
 def _person(legs: list[Leg], members: list[int] | tuple[int, ...], p: ClusterParams, prior: int = -1) -> Person:
-    """A person of one leg or two (what _split_group and the priors make)."""
+    """A person of one leg or two (what _split_modes and the priors make)."""
     if len(members) == 1:
         a = legs[members[0]]
         return Person(float(a.x), float(a.y), float(p.one_leg_score * a.score), [(a.x, a.y)], a.sensors, prior)
@@ -188,10 +261,13 @@ def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarr
         p.exclusive_margin_m, p.max_leg_distance_m)
     people = [_person(legs, (i,) if j < 0 else (i, j), p, prior=k)
               for k, i, j in zip(taken_k.tolist(), taken_i.tolist(), taken_j.tolist(), strict=True)]
-    rest = [i for i, f in enumerate(free.tolist()) if f]
-    if rest:
-        labels, _ = mean_shift(xy[rest], p.person_bandwidth_m)
-        people.extend(_people_of_modes(legs, rest, labels.tolist(), xy, p))
+    rest = np.flatnonzero(free)
+    if len(rest):
+        sub = xy[rest]
+        labels, _ = mean_shift(sub, p.person_bandwidth_m)
+        a, b = _split_modes(sub, labels, p.max_leg_distance_m)
+        rl = rest.tolist()
+        people.extend(_person(legs, (rl[i],) if j < 0 else (rl[i], rl[j]), p) for i, j in zip(a.tolist(), b.tolist(), strict=True))
     return people
 
 
@@ -263,25 +339,20 @@ def group_legs_frames(legs: Sequence[list[Leg]], p: ClusterParams | None = None)
     sizes = [len(lg) for lg in legs]
     if not sum(sizes):
         return out
-    xy = np.array([[lg.x, lg.y] for frame in legs for lg in frame])
-    labels, _, _ = mean_shift_groups(xy, np.repeat(np.arange(len(legs)), sizes), p.person_bandwidth_m)
-    at = 0
-    lab = labels.tolist()
-    for f, frame in enumerate(legs):
-        m = len(frame)
-        if m:
-            out[f] = _people_of_modes(frame, list(range(m)), lab[at:at + m], xy[at:at + m], p)
-        at += m
+    flat = [lg for frame in legs for lg in frame]
+    xy = np.array([v for lg in flat for v in (lg.x, lg.y)], dtype=np.float64).reshape(-1, 2)
+    frame_of = np.repeat(np.arange(len(legs)), sizes)
+    labels, _, _ = mean_shift_groups(xy, frame_of, p.person_bandwidth_m)
+    # a frame's modes are numbered after the previous frame's: people come out frame by frame
+    a, b = _split_modes(xy, labels, p.max_leg_distance_m)
+    fl = frame_of.tolist()
+    for i, j in zip(a.tolist(), b.tolist(), strict=True):
+        out[fl[i]].append(_person(flat, (i,) if j < 0 else (i, j), p))
     return out
 
 
-def _people_of_modes(legs: list[Leg], members: list[int], labels: list[int], xy: np.ndarray, p: ClusterParams) -> list[Person]:
-    """The restricted part of level 2: each mode's legs split into people of one or two legs."""
-    groups: dict[int, list[int]] = {}
-    for i, lab in zip(members, labels, strict=True):
-        groups.setdefault(lab, []).append(i)
-    people = []
-    for lab in sorted(groups):
-        for grp in _split_group(groups[lab], xy, p.max_leg_distance_m):
-            people.append(_person(legs, grp, p))
-    return people
+def warm_up() -> None:
+    """Load (or, the first time on a machine, compile) the clustering kernels now, not in a frame."""
+    legs = [Leg(0.0, 0.0, 5, 1.0), Leg(0.3, 0.0, 5, 1.0), Leg(0.6, 0.0, 5, 1.0)]
+    group_legs_frames([legs])
+    group_legs(legs, priors=np.array([[0.15, 0.0], [5.0, 5.0]]))

@@ -33,7 +33,7 @@ import numpy as np
 from .. import graph, messages
 from ..algorithms.detectors import Detection, make_detector
 from ..algorithms.fusion import FusedFrame, Fuser, SensorPoints, inverse_pose
-from ..algorithms.meanshift import warm_up
+from ..algorithms.people import warm_up
 from ..algorithms.pipeline import Params, SensorCal, SensorStage, people_of_frames
 from .base import ServiceContext, await_consumers
 
@@ -144,7 +144,7 @@ def process_scans(stage: SensorStage, msgs: list[dict], ctx: ServiceContext) -> 
 async def main(ctx: ServiceContext) -> int:
     site = ctx.site
     params = Params.from_site(site)
-    warm_up()  # the clustering kernel, loaded now rather than on the first frame
+    warm_up()  # the clustering kernels, loaded now rather than in the first frame
     stages = make_stages(ctx, params)
     ref = site.reference.id
     fuser = Fuser(ref, list(stages), params.fusion)

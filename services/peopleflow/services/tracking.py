@@ -20,8 +20,7 @@ import numpy as np
 
 from .. import graph, messages
 from ..algorithms.fusion import FreeSpace, inverse_pose, visible
-from ..algorithms.meanshift import warm_up
-from ..algorithms.people import Person
+from ..algorithms.people import Person, warm_up
 from ..algorithms.pipeline import Params
 from ..algorithms.tracker import Tracker, TrackOut
 from .base import OneInputStage, ServiceContext, await_consumers
@@ -72,7 +71,7 @@ def step(tracker: Tracker, msg: dict[str, Any]) -> tuple[list[TrackOut], list[Tr
 
 async def main(ctx: ServiceContext) -> int:
     params = Params.from_site(ctx.site)
-    warm_up()  # the leftover legs' mean shift kernel, loaded now rather than in a frame
+    warm_up()  # the clustering kernels, loaded now rather than in a frame
     tracker = Tracker(params.tracking, params.clustering)
     pub = ctx.bus.publisher(ctx.keys.tracks, reliable=True, check=False, batch=ctx.options.fast)
     gate = ctx.gate(graph.TRACKS)
