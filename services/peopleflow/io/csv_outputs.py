@@ -68,6 +68,8 @@ def _opt(d: dict[str, Any], key: str) -> str:
 
 def _field(text: str) -> str:
     """A text field as the csv module writes it (quoted only when it must be)."""
+    if text.isalnum():  # states, most portal names: nothing to quote (and the test is cheap)
+        return text
     if any(c in text for c in ',"\r\n'):
         return '"' + text.replace('"', '""') + '"'
     return text
@@ -78,7 +80,8 @@ def tracks_rows(msg: dict[str, Any], mobile: bool = False) -> list[str]:
     t = t_ms(msg["stamp_ns"])
     rows = []
     for tr in msg["tracks"]:
-        nums = _nums(float(tr["x"]), float(tr["y"]), float(tr["vx"]), float(tr["vy"]), float(tr["heading"]))
+        # no float(): "%.4f" takes ints too and refuses anything else (TypeError: the row is unusable)
+        nums = _nums(tr["x"], tr["y"], tr["vx"], tr["vy"], tr["heading"])
         line = f"{t},{int(tr['id'])},{nums},{_field(str(tr['state']))}"
         if mobile:
             line += f",{_opt(tr, 'sx')},{_opt(tr, 'sy')}"
@@ -98,7 +101,7 @@ def detections_rows(msg: dict[str, Any], mobile: bool = False) -> list[str]:
     t = t_ms(msg["stamp_ns"])
     rows = []
     for d in msg["detections"]:
-        line = f"{t},{_nums(float(d['x']), float(d['y']), float(d['score']))}"
+        line = f"{t},{_nums(d['x'], d['y'], d['score'])}"
         if mobile:
             line += f",{_opt(d, 'sx')},{_opt(d, 'sy')}"
         rows.append(line)

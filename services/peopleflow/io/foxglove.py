@@ -201,6 +201,18 @@ _COLORS = [(_color_json(r, g, b, 0.85), _color_json(r, g, b, 0.5)) for r, g, b i
 _STATES = {s: json.dumps(s) for s in ("walk", "stop", "")}
 
 
+_ENTITY = (
+    '{"timestamp":%s,"frame_id":%s,"id":"track-%d","lifetime":{"sec":0,"nsec":0},"frame_locked":false,'
+    '"metadata":[{"key":"state","value":%s}],'
+    # every primitive list present, even empty: viewers need not guess defaults
+    '"arrows":[],"cubes":[],"spheres":[],"lines":[],"triangles":[],"models":[],'
+    '"cylinders":[{"pose":{"position":{"x":%.4f,"y":%.4f,"z":0.85},"orientation":{"x":0,"y":0,"z":%.6f,"w":%.6f}},'
+    '"size":{"x":0.45,"y":0.45,"z":1.7},"bottom_scale":1,"top_scale":1,"color":%s}],'
+    '"texts":[{"pose":{"position":{"x":%.4f,"y":%.4f,"z":1.9},"orientation":{"x":0,"y":0,"z":0,"w":1}},'
+    '"billboard":true,"font_size":14,"scale_invariant":true,"color":{"r":1,"g":1,"b":1,"a":1},"text":"%d"}]}'
+)
+
+
 def scene_update_json(tracks: list[dict[str, Any]], stamp_ns: int, frame_id: str = ROOT_FRAME) -> bytes:
     """Every frame replaces the whole scene: delete all, then one entity (cylinder + id text) per track.
 
@@ -210,29 +222,20 @@ def scene_update_json(tracks: list[dict[str, Any]], stamp_ns: int, frame_id: str
     ts = '{"sec":%d,"nsec":%d}' % (t["sec"], t["nsec"])  # noqa: UP031 (JSON braces read better with %)
     fid = json.dumps(frame_id)
     ents = []
+    isfinite = math.isfinite
     for tr in tracks:
         tid = int(tr["id"])
         x, y = float(tr["x"]), float(tr["y"])
-        if not (math.isfinite(x) and math.isfinite(y)):
+        if not (isfinite(x) and isfinite(y)):
             continue
-        heading = float(tr.get("heading", 0.0) or 0.0)
-        if not math.isfinite(heading):
+        heading = tr.get("heading", 0.0) or 0.0
+        if not isfinite(heading):
             heading = 0.0
-        state = str(tr.get("state", ""))
-        state_json = _STATES.get(state) or json.dumps(state)
+        state = tr.get("state", "")
+        state_json = _STATES.get(state) or json.dumps(str(state))
         walking, standing = _COLORS[tid % len(_COLORS)]
-        qz, qw = math.sin(heading / 2.0), math.cos(heading / 2.0)
-        ents.append(
-            '{"timestamp":%s,"frame_id":%s,"id":"track-%d","lifetime":{"sec":0,"nsec":0},"frame_locked":false,'  # noqa: UP031 (JSON braces read better with %)
-            '"metadata":[{"key":"state","value":%s}],'
-            # every primitive list present, even empty: viewers need not guess defaults
-            '"arrows":[],"cubes":[],"spheres":[],"lines":[],"triangles":[],"models":[],'
-            '"cylinders":[{"pose":{"position":{"x":%.4f,"y":%.4f,"z":0.85},"orientation":{"x":0,"y":0,"z":%.6f,"w":%.6f}},'
-            '"size":{"x":0.45,"y":0.45,"z":1.7},"bottom_scale":1,"top_scale":1,"color":%s}],'
-            '"texts":[{"pose":{"position":{"x":%.4f,"y":%.4f,"z":1.9},"orientation":{"x":0,"y":0,"z":0,"w":1}},'
-            '"billboard":true,"font_size":14,"scale_invariant":true,"color":{"r":1,"g":1,"b":1,"a":1},"text":"%d"}]}'
-            % (ts, fid, tid, state_json, x, y, qz, qw, walking if state == "walk" else standing, x, y, tid)
-        )
+        ents.append(_ENTITY % (ts, fid, tid, state_json, x, y, math.sin(heading / 2.0), math.cos(heading / 2.0),
+                               walking if state == "walk" else standing, x, y, tid))
     return ('{"deletions":[{"timestamp":%s,"type":1,"id":""}],"entities":[%s]}' % (ts, ",".join(ents))).encode()  # noqa: UP031 (JSON braces read better with %)
 
 

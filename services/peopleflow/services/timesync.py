@@ -31,7 +31,7 @@ import numpy as np
 
 from .. import messages
 from ..algorithms import background as bg
-from ..algorithms import icp, temporal
+from ..algorithms import temporal
 from ..algorithms.params import from_dict
 from .base import ServiceContext
 
@@ -111,6 +111,8 @@ class OffsetTracker:
         else:
             a = angle_min + angle_increment * np.nonzero(fg)[0]
             r = np.asarray(ranges, dtype=np.float64)[fg] + self.params.fg_push_m
+            from ..algorithms import icp  # scipy: loaded only once there are scans to align
+
             c = self.cal.get(sid, {})
             xy = icp.transform(np.column_stack([r * np.cos(a), r * np.sin(a)]),
                                (c.get("x", 0.0), c.get("y", 0.0), c.get("yaw", 0.0)))

@@ -64,8 +64,11 @@ def track_dict(tr: TrackOut, ref_pose: list[float] | None) -> dict[str, Any]:
 
 
 def step(tracker: Tracker, msg: dict[str, Any]) -> tuple[list[TrackOut], list[TrackOut]]:
-    free = free_of(msg)
-    vis = (lambda xy: visible(free, xy)) if free else None
+    if msg.get("free") and "free_ranges" in msg:
+        def vis(xy: np.ndarray) -> np.ndarray:  # the free space is unpacked only when asked
+            return visible(free_of(msg), xy)
+    else:
+        vis = None
     return tracker.step(int(msg["stamp_ns"]), people_of(msg), vis)
 
 
