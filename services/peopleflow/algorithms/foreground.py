@@ -93,18 +93,12 @@ def foreground_many(
     labels = np.cumsum(brk) - 1
     keep = keep_blobs(labels, p.min_points)
     xy, beams, scan, labels = xy[keep], beams[keep].astype(np.int32), scan[keep], labels[keep]
-    cuts = np.searchsorted(scan, np.arange(b + 1))
-    out = []
-    for i in range(b):
-        lo, hi = cuts[i], cuts[i + 1]
-        lab = labels[lo:hi]
-        if len(lab):
-            # kept blobs renumbered 0..K-1 within the scan (labels are sorted: count the changes)
-            step = np.empty(len(lab), dtype=np.int32)
-            step[0] = 0
-            np.not_equal(lab[1:], lab[:-1], out=step[1:])
-            lab = np.cumsum(step, dtype=np.int32)
-        else:
-            lab = np.zeros(0, dtype=np.int32)
-        out.append((xy[lo:hi], beams[lo:hi], lab))
-    return out
+    cuts = np.searchsorted(scan, np.arange(b + 1)).tolist()
+    # kept blobs renumbered 0..K-1 within each scan: the rank of a point's blob among all
+    # kept blobs (labels are sorted: count the changes), less the rank of its scan's first
+    rank = np.zeros(len(labels), dtype=np.int32)
+    if len(labels) > 1:
+        np.cumsum(labels[1:] != labels[:-1], out=rank[1:])
+    if len(rank):
+        rank -= rank[np.asarray(cuts[:-1], dtype=np.intp)[scan]]
+    return [(xy[lo:hi], beams[lo:hi], rank[lo:hi]) for lo, hi in zip(cuts[:-1], cuts[1:], strict=True)]
