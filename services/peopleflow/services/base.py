@@ -308,7 +308,10 @@ class OneInputStage:
         self.sub = ctx.bus.subscribe(input_key)
         self.end_sub = ctx.bus.subscribe(ctx.keys.end(upstream))
 
-    async def run(self, handle: Callable[[dict[str, Any]], Awaitable[None]]) -> bool:
+    async def run(self, handle: Callable[[Any], Awaitable[None]],
+                  decode: Callable[[bytes], Any] | None = None) -> bool:
+        """decode: payload -> message (raises messages.MessageError); by default a dict of every
+        field. A typed decoder's messages must have a `seq` attribute."""
         ctx = self.ctx
         last_in = -1
         end_at: int | None = None
@@ -327,13 +330,18 @@ class OneInputStage:
             async for batch in self.sub.batches():
                 for key, payload in batch:
                     try:
-                        msg = messages.decode(payload, check=False)
+                        if decode is None:
+                            msg = messages.decode(payload, check=False)
+                            seq = int(msg["seq"])
+                        else:
+                            msg = decode(payload)
+                            seq = msg.seq
                         await handle(msg)
                     except (messages.MessageError, KeyError, TypeError, ValueError) as e:
                         ctx.count("bad")
                         ctx.report(f"{ctx.name}: bad message on {key}: {e}")
                         continue
-                    last_in = int(msg["seq"])
+                    last_in = seq
                     ctx.consumed(self.input_stream, last_in)
                     if end_at is not None and last_in >= end_at:
                         done.set()

@@ -9,8 +9,9 @@ finite input are published when tracking's end marker arrives (their last detect
 
 from __future__ import annotations
 
-from types import SimpleNamespace
 from typing import Any
+
+import msgspec
 
 from .. import graph, messages
 from ..algorithms.events import Event, EventDetector, EventParams
@@ -18,17 +19,48 @@ from ..algorithms.params import from_dict
 from .base import OneInputStage, ServiceContext, await_consumers
 
 
-def tracks_of(msg: dict[str, Any]) -> list[SimpleNamespace]:
-    out = []
-    stamp = int(msg["stamp_ns"])
-    for t in msg.get("tracks", []):
-        out.append(SimpleNamespace(
-            id=int(t["id"]), x=float(t["x"]), y=float(t["y"]), heading=float(t["heading"]), state=str(t["state"]),
-            first_ns=int(t.get("first_ns", stamp)), first_x=float(t.get("first_x", t["x"])),
-            first_y=float(t.get("first_y", t["y"])), last_ns=int(t.get("last_ns", stamp)),
-            last_x=float(t.get("last_x", t["x"])), last_y=float(t.get("last_y", t["y"])),
-        ))
-    return out
+class TrackRow(msgspec.Struct):
+    """What events need of one track of a `tracks` message (schemas/tracks.json); the
+    first / last detection default to the frame's own position and time."""
+
+    id: int
+    x: float
+    y: float
+    heading: float
+    state: str
+    first_ns: int | None = None
+    first_x: float | None = None
+    first_y: float | None = None
+    last_ns: int | None = None
+    last_x: float | None = None
+    last_y: float | None = None
+
+
+class TracksFrame(msgspec.Struct):
+    seq: int
+    stamp_ns: int
+    tracks: list[TrackRow]
+    frame: int = 0
+    ended: list[int] = []
+
+
+# Decoded straight into the fields above (the rest of a tracks message is skipped unread):
+# a third of the cost of a dict of every field and copying what is needed out of it.
+_DECODER = msgspec.msgpack.Decoder(TracksFrame)
+
+
+def decode_tracks(payload: bytes) -> TracksFrame:
+    try:
+        msg = _DECODER.decode(payload)
+    except msgspec.DecodeError as e:  # ValidationError included: a field of the wrong type, one missing
+        raise messages.MessageError(str(e)) from None
+    for t in msg.tracks:
+        if t.first_ns is None or t.last_ns is None or None in (t.first_x, t.first_y, t.last_x, t.last_y):
+            t.first_ns = msg.stamp_ns if t.first_ns is None else t.first_ns
+            t.last_ns = msg.stamp_ns if t.last_ns is None else t.last_ns
+            t.first_x, t.first_y = (t.x if t.first_x is None else t.first_x), (t.y if t.first_y is None else t.first_y)
+            t.last_x, t.last_y = (t.x if t.last_x is None else t.last_x), (t.y if t.last_y is None else t.last_y)
+    return msg
 
 
 def event_message(seq: int, e: Event) -> dict[str, Any]:
@@ -52,15 +84,15 @@ async def main(ctx: ServiceContext) -> int:
             seq += 1
         ctx.counters["events"] = seq
 
-    async def handle(msg: dict[str, Any]) -> None:
-        events = det.frame(int(msg["stamp_ns"]), tracks_of(msg), [int(i) for i in msg.get("ended", [])],
-                           int(msg.get("frame", 0)))
-        await publish(events)
+    async def handle(msg: TracksFrame) -> None:
+        events = det.frame(msg.stamp_ns, msg.tracks, msg.ended, msg.frame)
+        if events:
+            await publish(events)
 
     stage = OneInputStage(ctx, ctx.keys.tracks, graph.TRACKS, "tracking")
     ctx.announce()
     await await_consumers(ctx, graph.EVENTS)
-    if not await stage.run(handle):
+    if not await stage.run(handle, decode_tracks):
         return 0
     await publish(det.flush())
     ctx.end(graph.EVENTS, seq - 1)
