@@ -33,7 +33,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from .people import ClusterParams, Leg, Person, group_legs
 
@@ -180,6 +179,11 @@ class _Track:
 
 class Tracker:
     def __init__(self, params: TrackerParams | None = None, cluster: ClusterParams | None = None):
+        # scipy.optimize takes 0.4 s to import: paid by the processes that track, not by every
+        # importer of the tracker's parameters (fusion, the CLI)
+        from scipy.optimize import linear_sum_assignment
+
+        self._lsa = linear_sum_assignment
         self.p = params or TrackerParams()
         self.cp = cluster or ClusterParams()
         self.tracks: list[_Track] = []
@@ -313,12 +317,14 @@ class Tracker:
             # no two gated pairs share a track or a detection: the optimal assignment takes
             # them all (any other leaves one unmatched, and BIG outweighs every gated cost)
             return [(i, det_idx[jj]) for i, jj in pairs]
-        r, k = linear_sum_assignment(np.array(cost))
+        r, k = self._lsa(np.array(cost))
         return [(int(a), det_idx[int(b)]) for a, b in zip(r, k, strict=True) if cost[a][b] < BIG]
 
     def step(self, t_ns: int, people: list[Person], visible: Callable[[np.ndarray], np.ndarray] | None = None) -> tuple[list[TrackOut], list[TrackOut]]:
         """Advance to a frame; returns (reported confirmed tracks, tracks deleted now).
 
+        people: people.Person, or anything with its fields (the tracking service hands over
+        the detections as decoded, without copying them into Persons).
         visible: optional test of predicted positions (N, 2) -> (N,) bool, True where the
         sensors see through that place (fusion.visible); a track unseen there is gone, not
         occluded, and stops being reported at once; without it every unseen track coasts.

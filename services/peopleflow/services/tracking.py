@@ -16,36 +16,72 @@ from __future__ import annotations
 
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from .. import graph, messages
 from ..algorithms.fusion import FreeSpace, inverse_pose, visible
-from ..algorithms.people import Person, warm_up
+from ..algorithms.people import warm_up
 from ..algorithms.pipeline import Params
 from ..algorithms.tracker import Tracker, TrackOut
 from .base import OneInputStage, ServiceContext, await_consumers
 
 
-def people_of(msg: dict[str, Any]) -> list[Person]:
-    out = []
-    for d in msg.get("detections", []):
-        legs = [(float(a), float(b)) for a, b in d.get("legs", [])]
-        out.append(Person(float(d["x"]), float(d["y"]), float(d["score"]), legs, frozenset(d.get("sensors", []))))
-    return out
+class DetectionRow(msgspec.Struct):
+    """One detection of a `detections` message (schemas/detections.json), decoded with the
+    fields the tracker reads of a people.Person (`prior` is the tracker's, not the wire's)."""
+
+    x: float
+    y: float
+    score: float
+    legs: list[tuple[float, float]] = []
+    sensors: frozenset[str] = frozenset()
+    prior: int = -1
 
 
-def free_of(msg: dict[str, Any]) -> list[FreeSpace]:
-    free = msg.get("free") or []
-    if not free or "free_ranges" not in msg:
+class FreeRow(msgspec.Struct):
+    x: float
+    y: float
+    yaw: float
+    angle_min: float
+    angle_increment: float
+    bins: int
+    sensor: str = ""
+
+
+class DetectionsFrame(msgspec.Struct):
+    seq: int
+    stamp_ns: int
+    detections: list[DetectionRow]
+    frame: int | None = None
+    scan_seqs: dict[str, int] = {}
+    free: list[FreeRow] = []
+    free_ranges: bytes | None = None
+    ref_pose: list[float] | None = None
+
+
+# Decoded straight into the fields above, the fused points and the rest skipped unread
+# (msgspec): cheaper than a dict of every field and the Person objects made from it.
+_DECODER = msgspec.msgpack.Decoder(DetectionsFrame)
+
+
+def decode_detections(payload: bytes) -> DetectionsFrame:
+    try:
+        return _DECODER.decode(payload)
+    except msgspec.DecodeError as e:  # ValidationError included: a field of the wrong type, one missing
+        raise messages.MessageError(str(e)) from None
+
+
+def free_of(msg: DetectionsFrame) -> list[FreeSpace]:
+    if not msg.free or msg.free_ranges is None:
         return []
-    r = messages.f32_array(msg["free_ranges"])
+    r = messages.f32_array(msg.free_ranges)
     out, k = [], 0
-    for f in free:
-        n = int(f["bins"])
+    for f in msg.free:
+        n = f.bins
         if k + n > len(r):
             break
-        out.append(FreeSpace(float(f["x"]), float(f["y"]), float(f["yaw"]), float(f["angle_min"]),
-                             float(f["angle_increment"]), r[k:k + n], str(f.get("sensor", ""))))
+        out.append(FreeSpace(f.x, f.y, f.yaw, f.angle_min, f.angle_increment, r[k:k + n], f.sensor))
         k += n
     return out
 
@@ -63,13 +99,13 @@ def track_dict(tr: TrackOut, ref_pose: list[float] | None) -> dict[str, Any]:
     return d
 
 
-def step(tracker: Tracker, msg: dict[str, Any]) -> tuple[list[TrackOut], list[TrackOut]]:
-    if msg.get("free") and "free_ranges" in msg:
+def step(tracker: Tracker, msg: DetectionsFrame) -> tuple[list[TrackOut], list[TrackOut]]:
+    if msg.free and msg.free_ranges is not None:
         def vis(xy: np.ndarray) -> np.ndarray:  # the free space is unpacked only when asked
             return visible(free_of(msg), xy)
     else:
         vis = None
-    return tracker.step(int(msg["stamp_ns"]), people_of(msg), vis)
+    return tracker.step(msg.stamp_ns, msg.detections, vis)
 
 
 async def main(ctx: ServiceContext) -> int:
@@ -81,13 +117,13 @@ async def main(ctx: ServiceContext) -> int:
     seq = 0
     ctx.counters.update(frames=0, tracks=0, bad=0)
 
-    async def handle(msg: dict[str, Any]) -> None:
+    async def handle(msg: DetectionsFrame) -> None:
         nonlocal seq
         out, ended = step(tracker, msg)
-        ref_pose = msg.get("ref_pose")
+        ref_pose = msg.ref_pose
         tm = messages.make(
-            "tracks", "tracking", seq, int(msg["stamp_ns"]), frame=int(msg.get("frame", seq)),
-            scan_seqs=msg.get("scan_seqs", {}), tracks=[track_dict(t, ref_pose) for t in out],
+            "tracks", "tracking", seq, msg.stamp_ns, frame=seq if msg.frame is None else msg.frame,
+            scan_seqs=msg.scan_seqs, tracks=[track_dict(t, ref_pose) for t in out],
             ended=[int(t.id) for t in ended],
         )
         await gate.room(seq)
@@ -98,7 +134,7 @@ async def main(ctx: ServiceContext) -> int:
     stage = OneInputStage(ctx, ctx.keys.detections, graph.DETECTIONS, "fusion")
     ctx.announce()
     await await_consumers(ctx, graph.TRACKS)
-    if not await stage.run(handle):
+    if not await stage.run(handle, decode_detections):
         return 0
     ctx.end(graph.TRACKS, seq - 1)
     ctx.set_state("draining")
