@@ -126,8 +126,18 @@ class _SpeedWindow:
         pts = self.pts
         pts.append((t, x, y))
         lo = t - self.window_s
+        t0, x0, y0 = self.origin
+        s = self.sums
         while pts[0][0] < lo:
-            self._acc(*pts.popleft(), -1.0)
+            # _acc(..., -1) inline: this runs for every detection of every track
+            ot, ox, oy = pts.popleft()
+            d, u, v = ot - t0, ox - x0, oy - y0
+            s[0] -= d
+            s[1] -= u
+            s[2] -= v
+            s[3] -= d * d
+            s[4] -= d * u
+            s[5] -= d * v
         self.adds += 1
         if self.adds >= self.REBASE_EVERY or len(pts) == 1:
             self.adds = 0
@@ -136,7 +146,13 @@ class _SpeedWindow:
             for e in pts:
                 self._acc(*e, 1.0)
         else:
-            self._acc(t, x, y, 1.0)
+            d, u, v = t - t0, x - x0, y - y0
+            s[0] += d
+            s[1] += u
+            s[2] += v
+            s[3] += d * d
+            s[4] += d * u
+            s[5] += d * v
 
     def speed(self) -> float | None:
         """None while the window holds too little (under 3 detections or a quarter of its span)."""
@@ -172,6 +188,7 @@ class _Track:
     near_since: float | None = None  # merge bookkeeping
     seen_now: bool = False
     absent: float = 0.0  # time unseen while its place was in plain view (not occluded)
+    first_ns: int | None = None  # first_t on the frames' clock, once reported
 
     def unseen(self, t: float) -> float:
         return t - self.last_t
@@ -427,14 +444,23 @@ class Tracker:
         p = self.p
         conf = [tr for tr in self.tracks if tr.confirmed]
         drop = set()
+        # a pair farther apart than both merge distances is not close: no distance needed
+        far2 = (max(p.merge_m, p.merge_legs_m) * (1 + 1e-9)) ** 2
+        pos = [(tr.x[0], tr.x[1]) for tr in conf]
         for a in range(len(conf)):
+            ta = conf[a]
+            ax, ay = pos[a]
             for b in range(a + 1, len(conf)):
-                ta, tb = conf[a], conf[b]
-                d = math.hypot(ta.x[0] - tb.x[0], ta.x[1] - tb.x[1])
+                tb = conf[b]
+                young = tb if tb.first_t > ta.first_t else ta
+                bx, by = pos[b]
+                if (ax - bx) ** 2 + (ay - by) ** 2 > far2:
+                    young.near_since = None
+                    continue
+                d = math.hypot(ax - bx, ay - by)
                 # one person split in two: each track lives on one of his legs
                 one_each = len(ta.legs) <= 1 and len(tb.legs) <= 1 and ta.seen_now and tb.seen_now
                 close = d < p.merge_m or (one_each and d < p.merge_legs_m)
-                young = tb if tb.first_t > ta.first_t else ta
                 if close:
                     if young.near_since is None:
                         young.near_since = t
@@ -446,12 +472,15 @@ class Tracker:
             self.tracks = [tr for tr in self.tracks if id(tr) not in drop]
 
     def _out(self, tr: _Track, t: float) -> TrackOut:
+        x = tr.x
+        if tr.first_ns is None:
+            tr.first_ns = self._ns(tr.first_t)
+        # positional: this runs for every reported track of every frame
         return TrackOut(
-            id=tr.id, x=float(tr.x[0]), y=float(tr.x[1]), vx=float(tr.x[2]), vy=float(tr.x[3]),
-            heading=float(tr.heading if tr.heading_known else math.atan2(tr.x[3], tr.x[2])),
-            state=tr.state, coasting=not tr.seen_now, age=tr.frames, hits=tr.hits, legs=list(tr.legs),
-            first_ns=self._ns(tr.first_t), first_x=tr.first_xy[0], first_y=tr.first_xy[1],
-            last_ns=self._ns(tr.last_t), last_x=tr.last_xy[0], last_y=tr.last_xy[1],
+            tr.id, float(x[0]), float(x[1]), float(x[2]), float(x[3]),
+            float(tr.heading if tr.heading_known else math.atan2(x[3], x[2])),
+            tr.state, not tr.seen_now, tr.frames, tr.hits, list(tr.legs),
+            tr.first_ns, tr.first_xy[0], tr.first_xy[1], self._ns(tr.last_t), tr.last_xy[0], tr.last_xy[1],
         )
 
     def flush(self) -> list[TrackOut]:
