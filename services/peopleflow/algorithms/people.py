@@ -77,7 +77,8 @@ def cluster_legs_frames(
         return out
     frame = np.repeat(np.arange(len(pts)), sizes)
     xy = np.concatenate(pts)
-    sc = np.concatenate([np.ones(len(a)) if s is None else np.asarray(s, dtype=np.float64) for a, s in zip(pts, scores, strict=True)])
+    sc = (np.ones(len(xy)) if all(s is None for s in scores) else
+          np.concatenate([np.ones(len(a)) if s is None else np.asarray(s, dtype=np.float64) for a, s in zip(pts, scores, strict=True)]))
     labels, _, cframe = mean_shift_groups(xy, frame, p.leg_bandwidth_m)
     k = len(cframe)
     n = np.bincount(labels, minlength=k)
@@ -93,14 +94,21 @@ def cluster_legs_frames(
             ids = np.array([names.setdefault(nm, len(names)) for nm in sn], dtype=np.int64)
             so[at:at + len(a)] = ids[np.asarray(sof, dtype=np.int64)]
         at += len(a)
-    seen: list[list[str]] = [[] for _ in range(k)]
-    for name, j in names.items():
+    # each leg's sensors as a bit set (names in order of first appearance), one frozenset per set
+    ml = [0] * k
+    for j in names.values():
         for i in np.flatnonzero(np.bincount(labels[so == j], minlength=k)).tolist():
-            seen[i].append(name)
+            ml[i] |= 1 << j
+    sets: dict[int, frozenset[str]] = {}
+    order = list(names)
     nl, xl, yl, sl, fl = n.tolist(), cx.tolist(), cy.tolist(), ss.tolist(), cframe.tolist()
     for i in np.flatnonzero(n >= p.min_leg_points).tolist():
         m = nl[i]
-        out[fl[i]].append(Leg(xl[i] / m, yl[i] / m, int(m), sl[i] / m, frozenset(seen[i])))
+        bits = ml[i]
+        seen = sets.get(bits)
+        if seen is None:
+            seen = sets[bits] = frozenset(nm for b, nm in enumerate(order) if bits >> b & 1)
+        out[fl[i]].append(Leg(xl[i] / m, yl[i] / m, m, sl[i] / m, seen))
     return out
 
 

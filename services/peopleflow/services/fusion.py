@@ -80,8 +80,8 @@ def make_stages(ctx: ServiceContext, params: Params) -> dict[str, SensorStage]:
 def detections_message(seq: int, fr: FusedFrame, people: list, ref_pose: tuple[float, float, float] | None) -> dict:
     dets = []
     for p in people:
-        d: dict[str, Any] = {"x": p.x, "y": p.y, "score": p.score, "legs": [[float(a), float(b)] for a, b in p.legs],
-                             "sensors": sorted(p.sensors)}
+        # legs: (x, y) tuples of floats, written as msgpack arrays like lists
+        d: dict[str, Any] = {"x": p.x, "y": p.y, "score": p.score, "legs": p.legs, "sensors": sorted(p.sensors)}
         if ref_pose is not None:
             sx, sy = inverse_pose(np.array([[p.x, p.y]]), *ref_pose)[0]
             d["sx"], d["sy"] = float(sx), float(sy)
