@@ -52,9 +52,9 @@ from .config import BusConfig, Site
 
 PREFIX = "pf"
 ENV_ENDPOINT = "PEOPLEFLOW_BUS"  # overrides the site's [bus] endpoint (tests, several runs on one host)
-# A reliable publisher's recovery cache: well over the --fast flow window (base.FLOW_WINDOW
-# messages in flight), and about 10 s of a 25 Hz live stream.
-CACHE_SAMPLES = 512
+# A reliable publisher's recovery cache: twice the --fast flow window (base.FLOW_WINDOW
+# messages in flight, so at most as many samples), and about 40 s of a 25 Hz live stream.
+CACHE_SAMPLES = 1024
 HEARTBEAT_S = 0.1  # periodic heartbeat: a subscriber notices a lost last sample, and retries a failed recovery
 # A blocked reliable link is closed after this long (zenoh's default is 5 s, which a
 # loaded 2-core host can reach; the recovery cache covers a close, but not closing is better).

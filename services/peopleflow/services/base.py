@@ -25,8 +25,8 @@ from ..bus import Bus, Publisher
 from ..config import Site
 
 STATUS_PERIOD_S = 1.0
-ACK_PERIOD_S = 0.02  # well inside the window: 256 messages are >= 0.17 s even at 1,500 frames/s
-FLOW_WINDOW = 256  # messages a --fast producer may run ahead of its slowest consumer
+ACK_PERIOD_S = 0.02  # well inside the window: 512 messages are >= 0.34 s even at 1,500 frames/s
+FLOW_WINDOW = 512  # messages a --fast producer may run ahead of its slowest consumer (256: 2.5 % slower)
 
 
 @dataclass
@@ -121,7 +121,7 @@ class ServiceContext:
 
     def _publish_flow(self, joined: bool = False) -> None:
         if self._flow_pub is None:
-            self._flow_pub = self.bus.publisher(self.keys.flow(self.name))
+            self._flow_pub = self.bus.publisher(self.keys.flow(self.name), check=False)  # built here, many a second
         extra = {"joined": True} if joined else {}
         msg = messages.make("flow", self.name, self._flow_seq, time.time_ns(), service=self.name,
                             acked=dict(self._acked), **extra)
