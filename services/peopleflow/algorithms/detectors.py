@@ -21,7 +21,7 @@ from . import segments as sg
 from .params import from_dict
 
 
-@dataclass
+@dataclass(slots=True)
 class Detection:
     """What a detector found in one scan (sensor frame)."""
 

@@ -106,7 +106,7 @@ class OdomBuffer:
         return x0 + u * (x1 - x0), y0 + u * (y1 - y0), a0 + u * da
 
 
-@dataclass
+@dataclass(slots=True)
 class FreeSpace:
     """What one scan saw as empty: per angular bin, the nearest return (inf = none).
 
@@ -174,7 +174,7 @@ def visible(free: list[FreeSpace], xy: np.ndarray, margin_m: float = 0.3, max_ra
     return out
 
 
-@dataclass
+@dataclass(slots=True)
 class SensorPoints:
     """One scan's detected points, already in the site frame, on the reference clock."""
 
@@ -186,7 +186,7 @@ class SensorPoints:
     free: FreeSpace | None = None
 
 
-@dataclass
+@dataclass(slots=True)
 class FusedFrame:
     frame: int
     t_ns: int  # the reference scan's stamp (reference clock)
@@ -200,7 +200,7 @@ class FusedFrame:
     free: list[FreeSpace] = field(default_factory=list)  # free space of the scans used
 
 
-@dataclass
+@dataclass(slots=True)
 class _Pending:
     t_ns: int
     seq: int

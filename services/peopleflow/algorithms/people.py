@@ -37,7 +37,7 @@ class ClusterParams:
     exclusive_margin_m: float = 0.15  # a leg goes to a prior at most this farther than its nearest
 
 
-@dataclass
+@dataclass(slots=True)
 class Leg:
     x: float
     y: float
@@ -46,7 +46,7 @@ class Leg:
     sensors: frozenset[str] = frozenset()
 
 
-@dataclass
+@dataclass(slots=True)
 class Person:
     x: float
     y: float

@@ -70,7 +70,7 @@ class TrackerParams:
     absent_delete_s: float = 0.6  # ... and deleted after this
 
 
-@dataclass
+@dataclass(slots=True)
 class TrackOut:
     """What the tracker reports of one track in one frame."""
 
@@ -167,7 +167,7 @@ class _SpeedWindow:
         return math.hypot(m * stx - st * sx, m * sty - st * sy) / den
 
 
-@dataclass
+@dataclass(slots=True)
 class _Track:
     id: int
     x: list[float]  # [px, py, vx, vy]
