@@ -55,6 +55,18 @@ def point_in_polygon(x: np.ndarray | float, y: np.ndarray | float, poly: Sequenc
     return inside
 
 
+def _inside(x: float, y: float, poly: Sequence[tuple[float, float]]) -> bool:
+    """point_in_polygon for one point, in plain Python (numpy per edge costs more than the test)."""
+    inside = False
+    n = len(poly)
+    for i in range(n):
+        x1, y1 = poly[i]
+        x2, y2 = poly[(i + 1) % n]
+        if (y1 > y) != (y2 > y) and x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
+            inside = not inside
+    return inside
+
+
 def _dist_to_polygon(x: float, y: float, poly: Sequence[tuple[float, float]]) -> float:
     best = np.inf
     n = len(poly)
@@ -86,7 +98,7 @@ class EventDetector:
 
     def portal_at(self, x: float, y: float) -> str | None:
         for name, poly in self.portals:
-            if point_in_polygon(x, y, poly)[0]:
+            if _inside(float(x), float(y), poly):
                 return name
         if self.p.portal_margin_m > 0:
             for name, poly in self.portals:

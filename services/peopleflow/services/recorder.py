@@ -46,7 +46,7 @@ from ..io.foxglove import FoxgloveMirror
 from ..io.mcap_writer import CaptureWriter, ChannelSpec, bus_channel
 from .base import ServiceContext
 
-DRAIN_QUIET_S = 0.3
+DRAIN_QUIET_S = 0.2  # two of the reliable publishers' heartbeats (bus.HEARTBEAT_S): time to recover a lost last sample
 DRAIN_MAX_S = 3.0
 TICK_S = 0.1  # flush check when no message arrives
 COUNTER_EVERY = 256

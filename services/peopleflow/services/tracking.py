@@ -89,7 +89,8 @@ def free_of(msg: DetectionsFrame) -> list[FreeSpace]:
 def track_dict(tr: TrackOut, ref_pose: list[float] | None) -> dict[str, Any]:
     d: dict[str, Any] = {
         "id": tr.id, "x": tr.x, "y": tr.y, "vx": tr.vx, "vy": tr.vy, "heading": tr.heading, "state": tr.state,
-        "age": tr.age, "hits": tr.hits, "coasting": tr.coasting, "legs": [[float(a), float(b)] for a, b in tr.legs],
+        # legs: (x, y) tuples of floats, written as msgpack arrays like lists
+        "age": tr.age, "hits": tr.hits, "coasting": tr.coasting, "legs": tr.legs,
         "first_ns": tr.first_ns, "first_x": tr.first_x, "first_y": tr.first_y,
         "last_ns": tr.last_ns, "last_x": tr.last_x, "last_y": tr.last_y,
     }
