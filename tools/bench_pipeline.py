@@ -6,7 +6,8 @@ the process tree, and live latency from a scan's arrival to its tracks message.
 
 1. Simulates the hall (two sensors) for --minutes, calibrates it, and runs the whole
    graph with --fast: prints wall time, the factor over real time and peak RSS.
-   Also the CPU seconds each process used (from /proc, sampled), per reference frame.
+   Also the CPU seconds of the whole tree (the kernel's count) and of each service (its
+   own count, in the run summary), per reference frame.
 2. Runs the graph on a shorter simulation at recorded speed (as a live site would
    deliver scans) and, on the bus, times each reference scan's arrival against the
    arrival of the tracks message of its frame: prints p50 / p99 / max latency, for the
@@ -18,10 +19,11 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
+import re
+import resource
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -46,75 +48,27 @@ def simulate(folder: Path, seconds: float, seed: int) -> Path:
     return site
 
 
-def cpu_of_tree(root_pid: int, cpu: dict[str, float], names: dict[int, str]) -> None:
-    """Latest utime + stime (s) of every process under root_pid, by service name."""
-    tick = os.sysconf("SC_CLK_TCK")
-    children: dict[int, list[int]] = {}
-    stats: dict[int, list[str]] = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            f = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-            children.setdefault(int(f[1]), []).append(int(entry.name))
-            stats[int(entry.name)] = f
-        except (OSError, ValueError, IndexError):
-            continue
-    stack = [root_pid]
-    while stack:
-        pid = stack.pop()
-        stack.extend(children.get(pid, []))
-        if pid not in stats:
-            continue
-        if pid not in names:
-            try:
-                argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-                names[pid] = argv[argv.index(b"service") + 1].decode() if b"service" in argv else "run"
-            except (OSError, ValueError, IndexError):
-                continue
-        f = stats[pid]
-        cpu[f"{names[pid]}:{pid}"] = (int(f[11]) + int(f[12])) / tick  # utime, stime (fields 14, 15)
-
-
 def fast_run(site: Path, out: Path, seconds: float) -> None:
     env = dict(os.environ, PEOPLEFLOW_BUS=free_loopback_endpoint())
     argv = [sys.executable, "-m", "peopleflow.cli", "run", str(site), "--out", str(out), "--fast"]
-    cpu: dict[str, float] = {}
-    names: dict[int, str] = {}
-    done = threading.Event()
-
-    def sample_cpu() -> None:
-        # the /proc walk finds the run command's process tree via our own children
-        while not done.is_set():
-            for entry in Path("/proc").iterdir():
-                if entry.name.isdigit():
-                    try:
-                        if int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1]) == os.getpid():
-                            cpu_of_tree(int(entry.name), cpu, names)
-                    except (OSError, ValueError, IndexError):
-                        pass
-            time.sleep(0.2)
-
-    th = threading.Thread(target=sample_cpu, daemon=True)
-    th.start()
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     run = run_sampled(argv, env)
-    done.set()
-    th.join()
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     proc, err, wall, peak, per_process = run.proc, run.err, run.wall, run.peak_kb, run.per_process
     if proc.returncode != 0:
         print(err[-4000:], file=sys.stderr)
         raise SystemExit(f"run --fast failed with status {proc.returncode}")
-    print(f"run --fast: {seconds / 60:g} min of two-sensor data in {wall:.1f} s = {seconds / wall:.0f}x real time "
+    print(f"run --fast: {seconds / 60:g} min of two-sensor data in {wall:.1f} s = {seconds / wall:.1f}x real time "
           f"(start-up and drain included); peak RSS of the process tree {peak / 1024:.0f} MiB")
     print("peak RSS per process: " + ", ".join(f"{k} {v / 1024:.0f} MiB" for k, v in sorted(per_process.items())))
-    per_service: dict[str, float] = {}
-    for k, v in cpu.items():
-        per_service[k.split(":")[0]] = per_service.get(k.split(":")[0], 0.0) + v
+    # CPU: all of it from the kernel (the run and every process it waited for), each
+    # service's own from the run summary (its last status), the rest is the supervisor's
+    total = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    per_service = {m.group(1): float(m.group(2)) for m in re.finditer(r"^ +(\S+) +exit=.*?cpu_s=([0-9.]+)", err, re.M)}
+    per_service["run"] = max(0.0, total - sum(per_service.values()))
     frames = seconds * 25.0  # reference frames (the hall's SICK at 25 Hz)
-    total = sum(per_service.values())
-    print(f"CPU (sampled every 0.2 s, the last 0.2 s of each process may be missed): {total:.1f} s in all = "
-          f"{total / frames * 1e3:.2f} ms per reference frame; " + ", ".join(
-              f"{k} {v:.1f} s ({v / frames * 1e3:.2f} ms/frame)" for k, v in sorted(per_service.items())))
+    print(f"CPU: {total:.1f} s in all = {total / frames * 1e3:.2f} ms per reference frame; " + ", ".join(
+        f"{k} {v:.1f} s ({v / frames * 1e3:.2f} ms/frame)" for k, v in sorted(per_service.items())))
 
 
 async def measure_latency(site_path: Path, out: Path, endpoint: str) -> list[tuple[int, float]]:

@@ -47,22 +47,30 @@ def write_logs(folder: Path, minutes: float, sensors: int, rate_hz: float = 25.0
     return site, total
 
 
-def tree_rss_kb(root_pid: int, per_process: dict[str, int] | None = None) -> int:
-    """Sum of VmRSS of a process and all its descendants (Linux /proc); per_process keeps each one's peak."""
-    children: dict[int, list[int]] = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-            ppid = int(stat.rsplit(")", 1)[1].split()[1])
-            children.setdefault(ppid, []).append(int(entry.name))
-        except (OSError, ValueError, IndexError):
-            continue
-    total, stack = 0, [root_pid]
+def tree_pids(root_pid: int) -> list[int]:
+    """A process and all its descendants, from the kernel's children lists (Linux /proc):
+    a handful of reads, not a walk over every process of the machine, so the sampler
+    takes next to nothing from the run it measures."""
+    out, stack = [], [root_pid]
     while stack:
         pid = stack.pop()
-        stack.extend(children.get(pid, []))
+        out.append(pid)
+        try:
+            tasks = list(Path(f"/proc/{pid}/task").iterdir())
+        except OSError:
+            continue
+        for task in tasks:
+            try:
+                stack.extend(int(c) for c in (task / "children").read_text().split())
+            except (OSError, ValueError):
+                continue
+    return out
+
+
+def tree_rss_kb(root_pid: int, per_process: dict[str, int] | None = None) -> int:
+    """Sum of VmRSS of a process and all its descendants; per_process keeps each one's peak."""
+    total = 0
+    for pid in tree_pids(root_pid):
         try:
             for line in Path(f"/proc/{pid}/status").read_text().splitlines():
                 if line.startswith("VmRSS:"):
