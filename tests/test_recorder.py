@@ -206,3 +206,44 @@ def test_foxglove_scan_mirror_is_limited_by_message_stamp():
                     "ranges": ranges}, 1)
     assert sink.topics.count("foxglove/scan/sick") == 10
     assert sink.topics.count("foxglove/tf") == 1  # written once when attached
+
+
+def test_tracks_and_detections_rows_come_from_good_messages_only(tmp_path):
+    """The recorder reads tracks and detections through the fields its rows need; a message
+    that does not fit them is still recorded as received, reported, and writes no row."""
+    from types import SimpleNamespace
+
+    from peopleflow.bus import Keys
+    from peopleflow.services.recorder import Recorder
+
+    site = load_site(write_site(tmp_path, "rowsite"))
+    reports: list[str] = []
+    counts: dict[str, int] = {}
+    ctx = SimpleNamespace(site=site, options=SimpleNamespace(fast=True, extra={}, graph="full"), keys=Keys(site.name),
+                          count=lambda name, n=1: counts.__setitem__(name, counts.get(name, 0) + n),
+                          consumed=lambda *a: None, flush_acks=lambda: None, counters={}, report=reports.append)
+    out = tmp_path / "out"
+    out.mkdir()
+    rec = Recorder(ctx, out)
+    t0 = 1_375_192_800_000_000_000
+    track = {"id": 3, "x": 1.5, "y": -2.0, "vx": 0.5, "vy": 0.0, "heading": 0.25, "state": "walk", "legs": [[1.4, -2.0]],
+             "age": 10, "hits": 9, "coasting": False}
+    good = messages.make("tracks", "tracking", 0, t0, frame=0, tracks=[track], ended=[])
+    no_state = messages.make("tracks", "tracking", 1, t0 + 40_000_000, frame=1,
+                             tracks=[{k: v for k, v in track.items() if k != "state"}], ended=[])
+    detections = messages.make("detections", "fusion", 0, t0, frame=0, detections=[{"x": 1.5, "y": -2.0, "score": 1.0}])
+    text_score = messages.make("detections", "fusion", 1, t0 + 40_000_000, frame=1,
+                               detections=[{"x": 1.5, "y": -2.0, "score": "high"}])
+    batch = [(ctx.keys.tracks, messages.encode(m, check=False)) for m in (good, no_state)]
+    batch += [(ctx.keys.detections, messages.encode(m, check=False)) for m in (detections, text_score)]
+    batch.append((ctx.keys.tracks, b"\xc1 not msgpack"))
+    rec.handle(batch)
+    rec.close()
+    assert rec.messages == 5 and rec.bad == 3 and counts["bad_messages"] == 3
+    assert (out / "tracks.csv").read_text().splitlines()[1:] == ["1375192800000,3,1.5000,-2.0000,0.5000,0.0000,0.2500,walk"]
+    assert (out / "detections.csv").read_text().splitlines()[1:] == ["1375192800000,1.5000,-2.0000,1.0000"]
+    assert len(reports) == 2  # once per channel: what was wrong first
+    assert any("tracks message unusable" in r and "state" in r for r in reports)
+    with capture_set(out)[0].open("rb") as f:
+        recorded = [m.data for _, ch, m in make_reader(f).iter_messages() if ch.topic.startswith("pf/")]
+    assert recorded == [payload for _, payload in batch]  # every payload, good or bad, as received

@@ -129,7 +129,10 @@ def i32_array(b: bytes) -> np.ndarray:
 
 def points_bytes(xy: np.ndarray) -> bytes:
     """(N, 2) points as interleaved float32 x, y."""
-    return f32_bytes(np.asarray(xy, dtype=np.float64).reshape(-1, 2))
+    a = np.asarray(xy, dtype="<f4")
+    if a.ndim != 2 or a.shape[-1] != 2:
+        a = a.reshape(-1, 2)  # raises for what is not pairs
+    return a.tobytes()
 
 
 def points_array(b: bytes) -> np.ndarray:

@@ -20,12 +20,55 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, NotRequired, TextIO, TypedDict
+
+import msgspec
 
 TRACKS_HEADER = ("t_ms", "track_id", "x_m", "y_m", "vx_mps", "vy_mps", "heading_rad", "state")
 EVENTS_HEADER = ("t_ms", "track_id", "event", "x_m", "y_m", "angle_rad", "portal")
 DETECTIONS_HEADER = ("t_ms", "x_m", "y_m", "score")
 MOBILE_COLUMNS = ("sx_m", "sy_m")
+
+
+# What the rows read of a tracks / detections message (and the Foxglove people mirror of a
+# tracks one: id, x, y, heading, state). The recorder decodes those messages straight into
+# these (msgspec skips the legs, points, free space ... unread: a third to a quarter of
+# the cost of every field), and falls back to the whole message when one does not fit.
+class _TrackFields(TypedDict):
+    id: int
+    x: float
+    y: float
+    vx: float
+    vy: float
+    heading: float
+    state: str
+    sx: NotRequired[float]
+    sy: NotRequired[float]
+
+
+class _DetectionFields(TypedDict):
+    x: float
+    y: float
+    score: float
+    sx: NotRequired[float]
+    sy: NotRequired[float]
+
+
+class _TracksRows(TypedDict):
+    kind: str
+    seq: int
+    stamp_ns: int
+    tracks: list[_TrackFields]
+
+
+class _DetectionsRows(TypedDict):
+    kind: str
+    seq: int
+    stamp_ns: int
+    detections: list[_DetectionFields]
+
+
+ROW_DECODERS = {"tracks": msgspec.msgpack.Decoder(_TracksRows), "detections": msgspec.msgpack.Decoder(_DetectionsRows)}
 
 
 def t_ms(stamp_ns: int) -> str:

@@ -40,8 +40,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgspec
+
 from .. import graph, messages
-from ..io.csv_outputs import CsvOutputs
+from ..io.csv_outputs import ROW_DECODERS, CsvOutputs
 from ..io.foxglove import FoxgloveMirror
 from ..io.mcap_writer import CaptureWriter, ChannelSpec, bus_channel
 from .base import ServiceContext
@@ -167,13 +169,21 @@ class Recorder:
         ctx = self.ctx
         data_seen = False
         for topic, payload in batch:
-            try:
-                msg = messages.decode(payload, check=False)
-            except messages.MessageError as e:
-                msg, err = None, str(e)
-            else:
-                err = None
-            k = keys.get(topic) or self._new_key(topic, msg)
+            k = keys.get(topic)
+            msg, err = None, None
+            typed = ROW_DECODERS.get(k.kind) if k is not None else None
+            if typed is not None:
+                try:
+                    msg = typed.decode(payload)
+                except msgspec.DecodeError:  # does not fit: the whole message says what is wrong
+                    msg = None
+            if msg is None:
+                try:
+                    msg = messages.decode(payload, check=False)
+                except messages.MessageError as e:
+                    msg, err = None, str(e)
+            if k is None:
+                k = self._new_key(topic, msg)
             stamp = 0
             if msg is not None:
                 if not isinstance(msg, dict):
