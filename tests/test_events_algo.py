@@ -50,3 +50,15 @@ def test_flush_ends_the_living_tracks():
     ev = det.flush()
     assert [(e.event, e.portal) for e in ev] == [("exit", "west")]
     assert np.isfinite(ev[0].angle)
+
+
+def test_portal_test_of_one_point_agrees_with_the_vectorised_one():
+    from peopleflow.algorithms.events import _inside, point_in_polygon
+
+    rng = np.random.default_rng(4)
+    concave = [(0.0, 0.0), (4.0, 0.0), (4.0, 3.0), (2.0, 1.0), (0.0, 3.0)]  # a notch from above
+    pts = rng.uniform(-1, 5, (500, 2))
+    vec = point_in_polygon(pts[:, 0], pts[:, 1], concave)
+    assert [_inside(x, y, concave) for x, y in pts] == vec.tolist()
+    assert vec.any() and not vec.all()
+    assert not _inside(2.0, 2.0, concave) and _inside(1.0, 0.5, concave)  # in the notch; inside

@@ -137,3 +137,38 @@ def test_weights_pull_the_mode():
     # two points within the bandwidth: the mode is their weighted mean
     labels, centres = mean_shift(np.array([[0.0, 0.0], [0.1, 0.0]]), 0.5, weights=np.array([3.0, 1.0]))
     assert labels.tolist() == [0, 0] and np.allclose(centres, [[0.025, 0.0]])
+
+
+def test_a_mode_of_up_to_eight_legs_gets_the_best_pairing():
+    """The restricted split: the most pairs of legs at most a stride apart, then the least
+    total leg distance (checked against every pairing, enumerated here)."""
+    from peopleflow.algorithms.people import _split_modes
+
+    def best(xy: np.ndarray, max_d: float) -> tuple[int, float]:
+        def go(rest: tuple[int, ...]) -> tuple[int, float]:
+            if len(rest) < 2:
+                return 0, 0.0
+            i, others = rest[0], rest[1:]
+            top = go(others)
+            for j in others:
+                d = float(np.hypot(*(xy[i] - xy[j])))
+                if d <= max_d:
+                    n, c = go(tuple(k for k in others if k != j))
+                    if (n + 1, -(c + d)) > (top[0], -top[1]):
+                        top = (n + 1, c + d)
+            return top
+
+        return go(tuple(range(len(xy))))
+
+    rng = np.random.default_rng(11)
+    for m in (3, 4, 5, 6, 7, 8, 11):
+        for _ in range(20):
+            xy = rng.uniform(0, 1.6, (m, 2))
+            a, b = _split_modes(xy, np.zeros(m, dtype=np.int64), 0.85)
+            assert sorted(a.tolist() + [j for j in b.tolist() if j >= 0]) == list(range(m))  # each leg once
+            pairs = [(i, j) for i, j in zip(a.tolist(), b.tolist(), strict=True) if j >= 0]
+            assert all(np.hypot(*(xy[i] - xy[j])) <= 0.85 for i, j in pairs)
+            if m <= 8:  # exhaustive up to 8 legs (greedy beyond)
+                n, cost = best(xy, 0.85)
+                assert len(pairs) == n
+                assert sum(float(np.hypot(*(xy[i] - xy[j]))) for i, j in pairs) == pytest.approx(cost)
