@@ -146,8 +146,11 @@ class BackgroundDetector:
         r = np.asarray(ranges, dtype=np.float32)
         if self.model is None or self._filling is not None or self.bg.update:
             return [self.detect(row, angles) for row in r]  # the model changes from scan to scan
-        return [Detection(pts, beams, np.ones(len(pts), dtype=np.float32), labels)
-                for pts, beams, labels in fg.foreground_many(r, angles, self.model.mean, self.model.std, self.params)]
+        found = fg.foreground_many(r, angles, self.model.mean, self.model.std, self.params)
+        # every point scores 1: views of one read-only array, not an array per scan
+        ones = np.ones(max((len(pts) for pts, _, _ in found), default=0), dtype=np.float32)
+        ones.flags.writeable = False
+        return [Detection(pts, beams, ones[:len(pts)], labels) for pts, beams, labels in found]
 
 
 class SegmentDetector:

@@ -118,8 +118,9 @@ class SensorStage:
             site = [apply_pose(d.points, *pose) if pose is not None and len(d) else np.zeros((0, 2))
                     for d, pose in zip(dets, poses, strict=True)]
         else:  # one pose for the whole stack: all points in one transform
-            sizes = np.cumsum([len(d) for d in dets])[:-1]
-            site = np.split(apply_pose(np.concatenate([d.points for d in dets]), *poses[0]), sizes)
+            cuts = np.cumsum([0] + [len(d) for d in dets]).tolist()
+            moved = apply_pose(np.concatenate([d.points for d in dets]), *poses[0])
+            site = [moved[a:b] for a, b in zip(cuts[:-1], cuts[1:], strict=True)]  # np.split, without its overhead
         out = []
         for i, (det, pose) in enumerate(zip(dets, poses, strict=True)):
             if pose is None:  # a mobile sensor before its first odometry: nowhere to put the points
