@@ -12,16 +12,18 @@ fastjsonschema.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import fastjsonschema
 import msgspec
 import numpy as np
 
 SCHEMA_VERSION = 1
+T = TypeVar("T")
 SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
 
 
@@ -91,6 +93,21 @@ def _numpy_scalar(obj: Any) -> Any:
 
 _ENCODER = msgspec.msgpack.Encoder(enc_hook=_numpy_scalar)
 _DECODER = msgspec.msgpack.Decoder()
+
+
+def typed_decoder(typ: type[T]) -> Callable[[bytes], T]:
+    """A decoder straight into `typ`: a msgspec Struct or a TypedDict of the fields a stage
+    reads, the rest of the message skipped unread. What does not fit (a field missing or
+    of the wrong type, no msgpack at all) raises MessageError."""
+    dec = msgspec.msgpack.Decoder(typ)
+
+    def decode(data: bytes) -> T:
+        try:
+            return dec.decode(data)
+        except msgspec.DecodeError as e:  # ValidationError included
+            raise MessageError(str(e)) from None
+
+    return decode
 
 
 def encode(msg: dict[str, Any], check: bool = True) -> bytes:

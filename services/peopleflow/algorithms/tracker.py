@@ -111,25 +111,13 @@ class _SpeedWindow:
         self.sums = [0.0] * 6  # st, sx, sy, stt, stx, sty
         self.adds = 0
 
-    def _acc(self, t: float, x: float, y: float, sign: float) -> None:
-        t0, x0, y0 = self.origin
-        d, u, v = t - t0, x - x0, y - y0
-        s = self.sums
-        s[0] += sign * d
-        s[1] += sign * u
-        s[2] += sign * v
-        s[3] += sign * d * d
-        s[4] += sign * d * u
-        s[5] += sign * d * v
-
     def add(self, t: float, x: float, y: float) -> None:
         pts = self.pts
         pts.append((t, x, y))
         lo = t - self.window_s
         t0, x0, y0 = self.origin
         s = self.sums
-        while pts[0][0] < lo:
-            # _acc(..., -1) inline: this runs for every detection of every track
+        while pts[0][0] < lo:  # inline, not a method per term: this runs per detection of every track
             ot, ox, oy = pts.popleft()
             d, u, v = ot - t0, ox - x0, oy - y0
             s[0] -= d
@@ -140,19 +128,25 @@ class _SpeedWindow:
             s[5] -= d * v
         self.adds += 1
         if self.adds >= self.REBASE_EVERY or len(pts) == 1:
+            # re-based on the newest detection: the sums again from the window's detections
             self.adds = 0
             self.origin = pts[-1]
             self.sums = [0.0] * 6
             for e in pts:
-                self._acc(*e, 1.0)
+                self._add(*e)
         else:
-            d, u, v = t - t0, x - x0, y - y0
-            s[0] += d
-            s[1] += u
-            s[2] += v
-            s[3] += d * d
-            s[4] += d * u
-            s[5] += d * v
+            self._add(t, x, y)
+
+    def _add(self, t: float, x: float, y: float) -> None:
+        t0, x0, y0 = self.origin
+        d, u, v = t - t0, x - x0, y - y0
+        s = self.sums
+        s[0] += d
+        s[1] += u
+        s[2] += v
+        s[3] += d * d
+        s[4] += d * u
+        s[5] += d * v
 
     def speed(self) -> float | None:
         """None while the window holds too little (under 3 detections or a quarter of its span)."""

@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, NotRequired, TextIO, TypedDict
 
-import msgspec
+from .. import messages
 
 TRACKS_HEADER = ("t_ms", "track_id", "x_m", "y_m", "vx_mps", "vy_mps", "heading_rad", "state")
 EVENTS_HEADER = ("t_ms", "track_id", "event", "x_m", "y_m", "angle_rad", "portal")
@@ -68,7 +68,7 @@ class _DetectionsRows(TypedDict):
     detections: list[_DetectionFields]
 
 
-ROW_DECODERS = {"tracks": msgspec.msgpack.Decoder(_TracksRows), "detections": msgspec.msgpack.Decoder(_DetectionsRows)}
+ROW_DECODERS = {"tracks": messages.typed_decoder(_TracksRows), "detections": messages.typed_decoder(_DetectionsRows)}
 
 
 def t_ms(stamp_ns: int) -> str:
@@ -135,7 +135,7 @@ def tracks_rows(msg: dict[str, Any], mobile: bool = False) -> list[str]:
 def event_rows(msg: dict[str, Any], mobile: bool = False) -> list[str]:
     """The line of an `event` message (portal empty for walk / stop)."""
     portal = msg.get("portal") or ""
-    nums = _nums(float(msg["x"]), float(msg["y"]), float(msg["angle"]))
+    nums = _nums(msg["x"], msg["y"], msg["angle"])
     return [f"{t_ms(msg['stamp_ns'])},{int(msg['track_id'])},{_field(str(msg['event']))},{nums},{_field(str(portal))}"]
 
 

@@ -295,7 +295,7 @@ class OneInputStage:
     """The loop of a stage with one input stream (tracking, events).
 
     Subscribes at once (create it before `ctx.announce()`, so nothing sent after the
-    announcement is missed). `run(handle)` decodes each message and gives it to `handle`,
+    announcement is missed). `run(handle, decode)` decodes each message and gives it to `handle`,
     which publishes what it makes; then the message is acknowledged. A message that does
     not decode or whose fields are wrong is counted as bad and reported, never fatal.
     `run` returns True once `upstream`'s end marker for `input_stream` has come and
@@ -308,10 +308,9 @@ class OneInputStage:
         self.sub = ctx.bus.subscribe(input_key)
         self.end_sub = ctx.bus.subscribe(ctx.keys.end(upstream))
 
-    async def run(self, handle: Callable[[Any], Awaitable[None]],
-                  decode: Callable[[bytes], Any] | None = None) -> bool:
-        """decode: payload -> message (raises messages.MessageError); by default a dict of every
-        field. A typed decoder's messages must have a `seq` attribute."""
+    async def run(self, handle: Callable[[Any], Awaitable[None]], decode: Callable[[bytes], Any]) -> bool:
+        """decode: payload -> message with a `seq` (messages.typed_decoder of what the stage
+        reads); it raises messages.MessageError for a payload that does not fit."""
         ctx = self.ctx
         last_in = -1
         end_at: int | None = None
@@ -330,18 +329,13 @@ class OneInputStage:
             async for batch in self.sub.batches():
                 for key, payload in batch:
                     try:
-                        if decode is None:
-                            msg = messages.decode(payload, check=False)
-                            seq = int(msg["seq"])
-                        else:
-                            msg = decode(payload)
-                            seq = msg.seq
+                        msg = decode(payload)
                         await handle(msg)
                     except (messages.MessageError, KeyError, TypeError, ValueError) as e:
                         ctx.count("bad")
                         ctx.report(f"{ctx.name}: bad message on {key}: {e}")
                         continue
-                    last_in = seq
+                    last_in = msg.seq
                     ctx.consumed(self.input_stream, last_in)
                     if end_at is not None and last_in >= end_at:
                         done.set()

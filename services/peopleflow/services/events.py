@@ -46,20 +46,17 @@ class TracksFrame(msgspec.Struct):
 
 # Decoded straight into the fields above (the rest of a tracks message is skipped unread):
 # a third of the cost of a dict of every field and copying what is needed out of it.
-_DECODER = msgspec.msgpack.Decoder(TracksFrame)
+_decode = messages.typed_decoder(TracksFrame)
 
 
 def decode_tracks(payload: bytes) -> TracksFrame:
-    try:
-        msg = _DECODER.decode(payload)
-    except msgspec.DecodeError as e:  # ValidationError included: a field of the wrong type, one missing
-        raise messages.MessageError(str(e)) from None
+    msg = _decode(payload)
     for t in msg.tracks:
-        if t.first_ns is None or t.last_ns is None or None in (t.first_x, t.first_y, t.last_x, t.last_y):
-            t.first_ns = msg.stamp_ns if t.first_ns is None else t.first_ns
-            t.last_ns = msg.stamp_ns if t.last_ns is None else t.last_ns
-            t.first_x, t.first_y = (t.x if t.first_x is None else t.first_x), (t.y if t.first_y is None else t.first_y)
-            t.last_x, t.last_y = (t.x if t.last_x is None else t.last_x), (t.y if t.last_y is None else t.last_y)
+        if None in (t.first_ns, t.first_x, t.first_y, t.last_ns, t.last_x, t.last_y):
+            # without its first / last detection a track stands for them itself, at this frame
+            t.first_ns, t.last_ns = (msg.stamp_ns if v is None else v for v in (t.first_ns, t.last_ns))
+            t.first_x, t.last_x = (t.x if v is None else v for v in (t.first_x, t.last_x))
+            t.first_y, t.last_y = (t.y if v is None else v for v in (t.first_y, t.last_y))
     return msg
 
 

@@ -40,8 +40,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import msgspec
-
 from .. import graph, messages
 from ..io.csv_outputs import ROW_DECODERS, CsvOutputs
 from ..io.foxglove import FoxgloveMirror
@@ -174,8 +172,8 @@ class Recorder:
             typed = ROW_DECODERS.get(k.kind) if k is not None else None
             if typed is not None:
                 try:
-                    msg = typed.decode(payload)
-                except msgspec.DecodeError:  # does not fit: the whole message says what is wrong
+                    msg = typed(payload)
+                except messages.MessageError:  # does not fit: the whole message says what is wrong
                     msg = None
             if msg is None:
                 try:

@@ -60,16 +60,9 @@ class DetectionsFrame(msgspec.Struct):
     ref_pose: list[float] | None = None
 
 
-# Decoded straight into the fields above, the fused points and the rest skipped unread
-# (msgspec): cheaper than a dict of every field and the Person objects made from it.
-_DECODER = msgspec.msgpack.Decoder(DetectionsFrame)
-
-
-def decode_detections(payload: bytes) -> DetectionsFrame:
-    try:
-        return _DECODER.decode(payload)
-    except msgspec.DecodeError as e:  # ValidationError included: a field of the wrong type, one missing
-        raise messages.MessageError(str(e)) from None
+# Decoded straight into the fields above, the fused points and the rest skipped unread:
+# cheaper than a dict of every field and the Person objects made from it.
+decode_detections = messages.typed_decoder(DetectionsFrame)
 
 
 def free_of(msg: DetectionsFrame) -> list[FreeSpace]:
