@@ -257,6 +257,10 @@ def run_service(site: Site, name: str, main: ServiceMain, options: ServiceOption
     # What is alive now (modules, numpy, zenoh: ~10^5 objects) lives as long as the process:
     # out of the collector's sight, a full collection walks only what the service makes after
     gc.freeze()
+    # A stage makes and drops thousands of small containers per frame, almost none in a
+    # cycle: a young collection every 700 of them cost fusion 0.25 s of CPU per 30 minutes
+    # of --fast replay, every 7,000 costs it a twentieth of that.
+    gc.set_threshold(7000, 10, 10)
     return asyncio.run(_serve(site, name, main, options or ServiceOptions()))
 
 

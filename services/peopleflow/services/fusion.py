@@ -25,6 +25,7 @@ wait that long for slower sensors instead); a silent sensor is never waited for.
 from __future__ import annotations
 
 import asyncio
+import gc
 import time
 from typing import Any
 
@@ -145,6 +146,7 @@ async def main(ctx: ServiceContext) -> int:
     site = ctx.site
     params = Params.from_site(site)
     warm_up()  # the clustering kernels, loaded now rather than in the first frame
+    gc.freeze()  # numba's objects (~10^5) live as long as the process: out of the collector's sight
     stages = make_stages(ctx, params)
     ref = site.reference.id
     fuser = Fuser(ref, list(stages), params.fusion)

@@ -14,6 +14,7 @@ publishes end(tracks), waits until events and the recorder have drained it, and 
 
 from __future__ import annotations
 
+import gc
 from typing import Any
 
 import msgspec
@@ -106,6 +107,7 @@ async def main(ctx: ServiceContext) -> int:
     params = Params.from_site(ctx.site)
     warm_up()  # the clustering kernels, loaded now rather than in a frame
     tracker = Tracker(params.tracking, params.clustering)
+    gc.freeze()  # numba's and scipy's objects (~10^5) live as long as the process: out of the collector's sight
     pub = ctx.bus.publisher(ctx.keys.tracks, reliable=True, check=False, batch=ctx.options.fast)
     gate = ctx.gate(graph.TRACKS)
     seq = 0
