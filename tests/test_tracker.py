@@ -115,12 +115,11 @@ def test_assignment_is_optimal_when_gated_pairs_compete():
     leave A without its only detection, the optimum matches both."""
     tr = Tracker(TrackerParams(gate_m=0.7))
     run(tr, [[person(0.0, 0.0), person(1.0, 0.0)] for _ in range(6)])  # two still people
-    a, b = sorted(tr.tracks, key=lambda t: t.x[0])
+    a, b = np.argsort(tr.positions()[:, 0]).tolist()  # the tracks' rows, A then B
     dets = [Person(0.55, 0.0, 1.0, []), Person(1.6, 0.0, 1.0, [])]
-    matches = tr._assign([a, b], dets, [0, 1], [0.7, 0.7], False)
-    assert sorted(matches) == [(0, 0), (1, 1)]
+    assert sorted(tr._assign([a, b], dets, [0.7, 0.7])) == sorted([(a, 0), (b, 1)])
     # apart, each track has its own detection: the same pairs without the solver
     far = [Person(0.1, 0.0, 1.0, []), Person(1.1, 0.0, 1.0, [])]
-    assert sorted(tr._assign([a, b], far, [0, 1], [0.7, 0.7], False)) == [(0, 0), (1, 1)]
+    assert sorted(tr._assign([a, b], far, [0.7, 0.7])) == sorted([(a, 0), (b, 1)])
     # a detection outside every gate is nobody's
-    assert tr._assign([a, b], [Person(5.0, 5.0, 1.0, [])], [0], [0.7, 0.7], False) == []
+    assert tr._assign([a, b], [Person(5.0, 5.0, 1.0, [])], [0.7, 0.7]) == []

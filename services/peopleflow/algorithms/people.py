@@ -21,7 +21,8 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
-from .meanshift import mean_shift, mean_shift_groups
+from .meanshift import _kernel as _mean_shift_kernel
+from .meanshift import mean_shift_groups
 
 
 @dataclass(frozen=True)
@@ -264,19 +265,34 @@ def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarr
     if priors is None or not len(priors):
         return group_legs_frames([legs], p)[0]  # the one level-2 path fusion runs
     xy = np.array([v for lg in legs for v in (lg.x, lg.y)], dtype=np.float64).reshape(-1, 2)
-    taken_k, taken_i, taken_j, free = _match_priors(
-        xy, np.ascontiguousarray(priors, dtype=np.float64).reshape(-1, 2), p.prior_gate_m, p.single_leg_cost_m,
-        p.exclusive_margin_m, p.max_leg_distance_m)
-    people = [_person(legs, (i,) if j < 0 else (i, j), p, prior=k)
-              for k, i, j in zip(taken_k.tolist(), taken_i.tolist(), taken_j.tolist(), strict=True)]
+    ks, ia, ib = group_with_priors(xy, np.ascontiguousarray(priors, dtype=np.float64).reshape(-1, 2), p.prior_gate_m,
+                                   p.single_leg_cost_m, p.exclusive_margin_m, p.max_leg_distance_m, p.person_bandwidth_m)
+    return [_person(legs, (i,) if j < 0 else (i, j), p, prior=k)
+            for k, i, j in zip(ks.tolist(), ia.tolist(), ib.tolist(), strict=True)]
+
+
+@numba.njit(cache=True, nogil=True)
+def group_with_priors(xy, priors, gate, single, margin, max_leg, bandwidth):  # pragma: no cover - compiled
+    """group_legs with priors on leg positions (N, 2): (prior or -1, leg, other leg or -1) of
+    each person, the priors' people first (in the order taken), then those of the legs left
+    over, grouped by the restricted mean shift. Compiled whole: the tracker runs it per frame."""
+    tk, ti, tj, free = _match_priors(xy, priors, gate, single, margin, max_leg)
     rest = np.flatnonzero(free)
-    if len(rest):
-        sub = xy[rest]
-        labels, _ = mean_shift(sub, p.person_bandwidth_m)
-        a, b = _split_modes(sub, labels, p.max_leg_distance_m)
-        rl = rest.tolist()
-        people.extend(_person(legs, (rl[i],) if j < 0 else (rl[i], rl[j]), p) for i, j in zip(a.tolist(), b.tolist(), strict=True))
-    return people
+    nr = rest.size
+    if nr == 0:
+        return tk, ti, tj
+    sub = np.empty((nr, 2))
+    for q in range(nr):
+        sub[q, 0], sub[q, 1] = xy[rest[q], 0], xy[rest[q], 1]
+    labels, _, _ = _mean_shift_kernel(sub, np.ones(nr), np.array([0, nr], dtype=np.int64), bandwidth, 50, bandwidth * 1e-3)
+    a, b = _split_modes(sub, labels, max_leg)
+    nt, m = tk.size, a.size
+    ks, ia, ib = np.empty(nt + m, np.int64), np.empty(nt + m, np.int64), np.empty(nt + m, np.int64)
+    ks[:nt], ia[:nt], ib[:nt] = tk, ti, tj
+    for q in range(m):
+        ks[nt + q], ia[nt + q] = -1, rest[a[q]]
+        ib[nt + q] = rest[b[q]] if b[q] >= 0 else -1
+    return ks, ia, ib
 
 
 @numba.njit(cache=True, nogil=True)
