@@ -5,13 +5,13 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install demo test test-fast lint bench clean
 
-# numba compiles the clustering kernels once per machine (about 20 s) and caches it; doing
+# numba compiles the clustering and tracking kernels once per machine (about 60 s) and caches it; doing
 # it here keeps that off the first frame of the first run and out of timed tests.
 # The project's own bytecode is compiled here too: where PYTHONDONTWRITEBYTECODE is set
 # (as on our CI machines) every service process would compile it again at each start.
 install: $(STAMP)
 	$(VENV)/bin/python -m compileall -q services/peopleflow
-	$(VENV)/bin/python -c 'from peopleflow.algorithms.people import warm_up; warm_up()'
+	$(VENV)/bin/python -c 'from peopleflow.algorithms.tracker import warm_up; warm_up()'
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)

@@ -689,3 +689,18 @@ class Tracker:
             _report(self._F, self._Z, r, fo, zo, q, self.t0_ns or 0)
         self.n = 0
         return self._outs(fo, zo)
+
+
+def warm_up() -> None:
+    """Load (or, the first time on a machine, compile) the tracker's kernels and the
+    clustering's now, not in a frame: a throwaway tracker through two people who approach,
+    so that every stage runs, the solver's too."""
+    from .people import warm_up as warm_up_clustering
+
+    warm_up_clustering()
+    tr = Tracker()
+    for k in range(12):
+        x = 0.6 - 0.04 * k
+        tr.step(k * 40_000_000, [Person(-x, 0.0, 1.0, [(-x, 0.1), (-x, -0.1)]), Person(x, 0.0, 1.0, [(x, 0.1)])])
+    tr._assign([0, 1], [Person(0.0, 0.0, 1.0, []), Person(0.1, 0.0, 1.0, [])], [1.0, 1.0])
+    tr.flush()

@@ -22,9 +22,8 @@ import numpy as np
 
 from .. import graph, messages
 from ..algorithms.fusion import FreeSpace, inverse_pose, visible
-from ..algorithms.people import warm_up
 from ..algorithms.pipeline import Params
-from ..algorithms.tracker import Tracker, TrackOut
+from ..algorithms.tracker import Tracker, TrackOut, warm_up
 from .base import OneInputStage, ServiceContext, await_consumers
 
 
@@ -105,7 +104,7 @@ def step(tracker: Tracker, msg: DetectionsFrame) -> tuple[list[TrackOut], list[T
 
 async def main(ctx: ServiceContext) -> int:
     params = Params.from_site(ctx.site)
-    warm_up()  # the clustering kernels, loaded now rather than in a frame
+    warm_up()  # the tracker's and the clustering's kernels, loaded now rather than in a frame
     tracker = Tracker(params.tracking, params.clustering)
     gc.freeze()  # numba's and scipy's objects (~10^5) live as long as the process: out of the collector's sight
     pub = ctx.bus.publisher(ctx.keys.tracks, reliable=True, check=False, batch=ctx.options.fast)
