@@ -33,6 +33,7 @@ from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 
@@ -143,34 +144,40 @@ class FreeSpace:
         return rb.astype(np.float32), angle_increment * k
 
     def sees_through(self, xy: np.ndarray, margin_m: float = 0.3, max_range_m: float = 10.0) -> np.ndarray:
-        """True where the scan's beams pass beyond the points (nothing there, nothing in front).
+        """True where the scan's beams pass beyond the points (nothing there, nothing in front)."""
+        p = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
+        out = np.zeros(len(p), dtype=np.bool_)
+        _sees_through(self.x, self.y, self.yaw, self.angle_min, self.angle_increment, self.ranges, p,
+                      margin_m, max_range_m, out)
+        return out
 
-        Plain Python: the tracker asks about its few unseen tracks each frame, too few
-        points for numpy's per-call cost to pay off."""
-        c, s = math.cos(self.yaw), math.sin(self.yaw)
-        rg = self.ranges
-        n = len(rg)
-        out = []
-        for px, py in np.asarray(xy, dtype=np.float64).reshape(-1, 2).tolist():
-            dx, dy = px - self.x, py - self.y
-            lx, ly = c * dx + s * dy, -s * dx + c * dy
-            r = math.hypot(lx, ly)
-            f = (math.atan2(ly, lx) - self.angle_min) / self.angle_increment
-            if not (r <= max_range_m and 0 <= f < n):
-                out.append(False)
-                continue
-            i = int(f)
-            beyond = min(rg[max(i - 1, 0)], rg[i], rg[min(i + 1, n - 1)])
-            out.append(bool(beyond > r + margin_m))
-        return np.array(out, dtype=bool)
+
+@numba.njit(cache=True, nogil=True)
+def _sees_through(x, y, yaw, angle_min, inc, ranges, xy, margin, max_range, out):  # pragma: no cover - compiled
+    """out[q] |= the free space seen from (x, y, yaw) passes beyond point q (compiled: the
+    tracker asks about its unseen tracks every frame)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    n = ranges.size
+    for q in range(xy.shape[0]):
+        if out[q]:
+            continue
+        dx, dy = xy[q, 0] - x, xy[q, 1] - y
+        lx, ly = c * dx + s * dy, -s * dx + c * dy
+        r = math.hypot(lx, ly)
+        f = (math.atan2(ly, lx) - angle_min) / inc
+        if not (r <= max_range and 0 <= f < n):
+            continue
+        i = int(f)
+        if min(ranges[max(i - 1, 0)], ranges[i], ranges[min(i + 1, n - 1)]) > r + margin:
+            out[q] = True
 
 
 def visible(free: list[FreeSpace], xy: np.ndarray, margin_m: float = 0.3, max_range_m: float = 10.0) -> np.ndarray:
     """True where at least one sensor's last scan passes beyond the points."""
-    p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-    out = np.zeros(len(p), dtype=bool)
+    p = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
+    out = np.zeros(len(p), dtype=np.bool_)
     for f in free:
-        out |= f.sees_through(p, margin_m, max_range_m)
+        _sees_through(f.x, f.y, f.yaw, f.angle_min, f.angle_increment, f.ranges, p, margin_m, max_range_m, out)
     return out
 
 
@@ -366,3 +373,11 @@ def compensate(points: np.ndarray, dt_s: float, track_xy: np.ndarray, track_v: n
     out = points.copy()
     out[near] += tv[j[near]] * dt_s
     return out
+
+
+def warm_up() -> None:
+    """Load (or, the first time on a machine, compile) the visibility kernel now, not in a
+    frame: for free space computed here and for free space read from a message (read-only)."""
+    ranges = np.full(8, 5.0, dtype=np.float32)
+    readonly = np.frombuffer(ranges.tobytes(), dtype=np.float32)
+    visible([FreeSpace(0.0, 0.0, 0.0, -0.5, 0.125, r) for r in (ranges, readonly)], np.array([[1.0, 0.0]]))

@@ -21,6 +21,7 @@ import msgspec
 import numpy as np
 
 from .. import graph, messages
+from ..algorithms import fusion
 from ..algorithms.fusion import FreeSpace, inverse_pose, visible
 from ..algorithms.pipeline import Params
 from ..algorithms.tracker import Tracker, TrackOut, warm_up
@@ -35,7 +36,6 @@ class DetectionRow(msgspec.Struct):
     y: float
     score: float
     legs: list[tuple[float, float]] = []
-    sensors: frozenset[str] = frozenset()
     prior: int = -1
 
 
@@ -104,7 +104,8 @@ def step(tracker: Tracker, msg: DetectionsFrame) -> tuple[list[TrackOut], list[T
 
 async def main(ctx: ServiceContext) -> int:
     params = Params.from_site(ctx.site)
-    warm_up()  # the tracker's and the clustering's kernels, loaded now rather than in a frame
+    warm_up()  # the tracker's, the clustering's and the visibility kernels, loaded now rather than in a frame
+    fusion.warm_up()
     tracker = Tracker(params.tracking, params.clustering)
     gc.freeze()  # numba's and scipy's objects (~10^5) live as long as the process: out of the collector's sight
     pub = ctx.bus.publisher(ctx.keys.tracks, reliable=True, check=False, batch=ctx.options.fast)
