@@ -123,3 +123,41 @@ def test_assignment_is_optimal_when_gated_pairs_compete():
     assert sorted(tr._assign([a, b], far, [0.7, 0.7])) == sorted([(a, 0), (b, 1)])
     # a detection outside every gate is nobody's
     assert tr._assign([a, b], [Person(5.0, 5.0, 1.0, [])], [0.7, 0.7]) == []
+
+
+def test_a_crowd_beyond_the_first_allocation_keeps_its_ids():
+    """40 people walking in columns (the state starts with room for 16 tracks and grows),
+    the first row of them leaving after 2 s (rows are deleted and the rest move up)."""
+    def crowd(k: int) -> list[Person]:
+        t = k * 0.04
+        out = []
+        for i in range(40):
+            col, row = i % 8, i // 8
+            if row == 0 and t >= 2.0:
+                continue  # the first row has left
+            out.append(person(2.0 * col, 2.0 * row + 0.8 * t))
+        return out
+
+    res = run(Tracker(), [crowd(k) for k in range(150)])
+    at_1s = {round(tr.x / 2.0) * 100 + round((tr.y - 0.8) / 2.0): tr.id for tr in res[25][0]}
+    assert len(res[25][0]) == 40 and sorted(at_1s.values()) == list(range(1, 41))  # nobody was born twice
+    ended = [tr.id for _, e in res for tr in e]
+    assert sorted(ended) == sorted(at_1s[c * 100] for c in range(8))  # exactly the first row ended
+    last = res[-1][0]
+    assert len(last) == 32
+    for tr in last:  # everyone else kept the id of their place
+        assert at_1s[round(tr.x / 2.0) * 100 + round((tr.y - 0.8 * 149 * 0.04) / 2.0)] == tr.id
+        assert tr.state == "walk" and abs(tr.vy - 0.8) < 0.1
+
+
+def test_speed_window_at_a_high_frame_rate():
+    """At 200 frames/s the speed window (0.8 s) would hold 160 detections, more than its ring
+    keeps: the oldest go first, and the speed and state still follow the person."""
+    dt_ns = 5_000_000
+    tracker = Tracker()
+    out = []
+    for k in range(600):  # walking at 1 m/s for 1.5 s, then standing
+        out.append(tracker.step(T0 + k * dt_ns, [person(min(k * 0.005, 1.5), 0.0)]))
+    walking = out[250][0][0]
+    assert walking.state == "walk" and abs(walking.vx - 1.0) < 0.15
+    assert out[-1][0][0].state == "stop" and out[-1][0][0].id == walking.id
