@@ -8,6 +8,7 @@ import pytest
 
 from message_examples import examples
 from peopleflow import messages
+from peopleflow.algorithms.tracker import detections_array
 from peopleflow.services.events import decode_tracks
 from peopleflow.services.tracking import decode_detections
 
@@ -32,8 +33,14 @@ def test_the_tracker_reads_detections_as_people():
     msg = decode_detections(messages.encode(d))
     assert msg.seq == d["seq"] and msg.stamp_ns == d["stamp_ns"]
     assert [(p.x, p.y, p.score) for p in msg.detections] == [(q["x"], q["y"], q["score"]) for q in d["detections"]]
-    assert all(isinstance(p.sensors, frozenset) and p.prior == -1 for p in msg.detections)
+    assert all(p.prior == -1 for p in msg.detections)
     assert [list(map(list, p.legs)) for p in msg.detections] == [q.get("legs", []) for q in d["detections"]]
+    # and as the tracker's detection rows: position, score, up to two legs, no prior
+    rows = detections_array(msg.detections)
+    for row, q in zip(rows.tolist(), d["detections"], strict=True):
+        legs = q.get("legs", [])[:2]
+        assert row[:4] == [q["x"], q["y"], q["score"], len(legs)]
+        assert row[4:4 + 2 * len(legs)] == [v for leg in legs for v in leg] and row[8] == -1
 
 
 @pytest.mark.parametrize("decode, kind, field, value", [
