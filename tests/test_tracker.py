@@ -161,3 +161,18 @@ def test_speed_window_at_a_high_frame_rate():
     walking = out[250][0][0]
     assert walking.state == "walk" and abs(walking.vx - 1.0) < 0.15
     assert out[-1][0][0].state == "stop" and out[-1][0][0].id == walking.id
+
+
+def test_parameters_reach_the_compiled_steps():
+    """Confirmation and deletion follow the parameters given, not the defaults."""
+    frames = [[person(0.0, 0.0)] for _ in range(20)] + [[] for _ in range(80)]  # 3.2 s unseen
+
+    def first_report_and_end(params: TrackerParams) -> tuple[int, int]:
+        res = run(Tracker(params), frames)
+        return (next(k for k, (out, _) in enumerate(res) if out),
+                next(k for k, (_, ended) in enumerate(res) if ended))
+
+    default = first_report_and_end(TrackerParams())
+    late, early = first_report_and_end(TrackerParams(confirm_hits=8, delete_unseen_s=0.5))
+    assert default[0] < late == 7  # 8 hits: reported from the 8th frame (index 7)
+    assert early < default[1] and early - 19 <= 0.5 / 0.04 + 1  # ended within 0.5 s unseen

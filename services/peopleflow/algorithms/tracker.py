@@ -120,14 +120,23 @@ ND = 10
 
 
 def _param_vector(p: TrackerParams, c: ClusterParams) -> np.ndarray:
-    return np.array([
-        p.gate_m, p.gate_growth_mps, p.max_gate_m, p.recent_s, p.confirm_hits, p.confirm_age_s, p.tentative_unseen_s,
-        p.delete_unseen_s, p.report_unseen_s, p.coast_decay_s, p.birth_min_score, p.birth_clearance_m,
-        p.birth_clearance_pair_m, p.merge_m, p.merge_s, p.merge_legs_m, p.q_accel, p.r_meas_m, p.init_speed_std,
-        p.stop_speed, p.walk_speed, p.state_hold_s, p.speed_window_s, p.heading_smooth, float(p.regroup),
-        p.absent_report_s, p.absent_delete_s, c.prior_gate_m, c.single_leg_cost_m, c.exclusive_margin_m,
-        c.max_leg_distance_m, c.person_bandwidth_m, c.one_leg_score, c.two_leg_score,
-    ], dtype=np.float64)
+    v = np.full(C_TWO_LEG + 1, np.nan)
+    for i, value in (
+        (P_GATE, p.gate_m), (P_GROWTH, p.gate_growth_mps), (P_MAX_GATE, p.max_gate_m), (P_RECENT, p.recent_s),
+        (P_CONFIRM_HITS, p.confirm_hits), (P_CONFIRM_AGE, p.confirm_age_s), (P_TENTATIVE, p.tentative_unseen_s),
+        (P_DELETE, p.delete_unseen_s), (P_REPORT, p.report_unseen_s), (P_DECAY, p.coast_decay_s),
+        (P_BIRTH_SCORE, p.birth_min_score), (P_CLEAR, p.birth_clearance_m), (P_CLEAR_PAIR, p.birth_clearance_pair_m),
+        (P_MERGE, p.merge_m), (P_MERGE_S, p.merge_s), (P_MERGE_LEGS, p.merge_legs_m), (P_Q, p.q_accel),
+        (P_R, p.r_meas_m), (P_INIT_SPEED, p.init_speed_std), (P_STOP, p.stop_speed), (P_WALK, p.walk_speed),
+        (P_HOLD, p.state_hold_s), (P_WINDOW, p.speed_window_s), (P_HEADING_SMOOTH, p.heading_smooth),
+        (P_REGROUP, float(p.regroup)), (P_ABSENT_REPORT, p.absent_report_s), (P_ABSENT_DELETE, p.absent_delete_s),
+        (C_PRIOR_GATE, c.prior_gate_m), (C_SINGLE, c.single_leg_cost_m), (C_MARGIN, c.exclusive_margin_m),
+        (C_MAX_LEG, c.max_leg_distance_m), (C_BANDWIDTH, c.person_bandwidth_m), (C_ONE_LEG, c.one_leg_score),
+        (C_TWO_LEG, c.two_leg_score),
+    ):
+        v[i] = value
+    assert not np.isnan(v).any(), "a kernel parameter without a value"
+    return v
 
 
 def detections_array(people: Sequence[Person]) -> np.ndarray:
