@@ -5,7 +5,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install demo test test-fast lint bench clean
 
-# numba compiles the clustering and tracking kernels once per machine (about 60 s) and caches it; doing
+# numba compiles the clustering and tracking kernels once per machine (about 40 s) and caches them; doing
 # it here keeps that off the first frame of the first run and out of timed tests.
 # The project's own bytecode is compiled here too: where PYTHONDONTWRITEBYTECODE is set
 # (as on our CI machines) every service process would compile it again at each start.

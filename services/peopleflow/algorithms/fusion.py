@@ -145,11 +145,7 @@ class FreeSpace:
 
     def sees_through(self, xy: np.ndarray, margin_m: float = 0.3, max_range_m: float = 10.0) -> np.ndarray:
         """True where the scan's beams pass beyond the points (nothing there, nothing in front)."""
-        p = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
-        out = np.zeros(len(p), dtype=np.bool_)
-        _sees_through(self.x, self.y, self.yaw, self.angle_min, self.angle_increment, self.ranges, p,
-                      margin_m, max_range_m, out)
-        return out
+        return visible([self], xy, margin_m, max_range_m)
 
 
 @numba.njit(cache=True, nogil=True)

@@ -292,20 +292,26 @@ def _hits(F, Z, W, D, matches, t, pp):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _window_term(F, W, r, k, sign):  # pragma: no cover - compiled
+    """Window entry k into (sign 1) or out of (sign -1) the track's regression sums,
+    relative to the sums' origin (negating a term is exact: out undoes in bit for bit)."""
+    d, u, v = W[r, k, 0] - F[r, WT0], W[r, k, 1] - F[r, WX0], W[r, k, 2] - F[r, WY0]
+    F[r, S0] += sign * d
+    F[r, S1] += sign * u
+    F[r, S2] += sign * v
+    F[r, S3] += sign * (d * d)
+    F[r, S4] += sign * (d * u)
+    F[r, S5] += sign * (d * v)
+
+
+@numba.njit(cache=True, nogil=True)
 def _window_add(F, Z, W, r, t, x, y, window_s):  # pragma: no cover - compiled
     """A detection into the track's speed window: the regression's sums follow the
     detections as they come and go (relative to an origin near them, re-based now and then)."""
     cap = W.shape[1]
     ln, hd = Z[r, WLEN], Z[r, WHEAD]
-    t0, x0, y0 = F[r, WT0], F[r, WX0], F[r, WY0]
     if ln == cap:  # full: the oldest goes first
-        d, u, v = W[r, hd, 0] - t0, W[r, hd, 1] - x0, W[r, hd, 2] - y0
-        F[r, S0] -= d
-        F[r, S1] -= u
-        F[r, S2] -= v
-        F[r, S3] -= d * d
-        F[r, S4] -= d * u
-        F[r, S5] -= d * v
+        _window_term(F, W, r, hd, -1.0)
         hd = (hd + 1) % cap
         ln -= 1
     pos = (hd + ln) % cap
@@ -313,36 +319,21 @@ def _window_add(F, Z, W, r, t, x, y, window_s):  # pragma: no cover - compiled
     ln += 1
     lo = t - window_s
     while W[r, hd, 0] < lo:
-        d, u, v = W[r, hd, 0] - t0, W[r, hd, 1] - x0, W[r, hd, 2] - y0
-        F[r, S0] -= d
-        F[r, S1] -= u
-        F[r, S2] -= v
-        F[r, S3] -= d * d
-        F[r, S4] -= d * u
-        F[r, S5] -= d * v
+        _window_term(F, W, r, hd, -1.0)
         hd = (hd + 1) % cap
         ln -= 1
     Z[r, WLEN], Z[r, WHEAD] = ln, hd
     Z[r, WADDS] += 1
     if Z[r, WADDS] >= REBASE_EVERY or ln == 1:
+        # re-based on the newest detection: the sums again from the window's detections
         Z[r, WADDS] = 0
         newest = (hd + ln - 1) % cap
-        t0, x0, y0 = W[r, newest, 0], W[r, newest, 1], W[r, newest, 2]
-        F[r, WT0], F[r, WX0], F[r, WY0] = t0, x0, y0
-        for s in range(S0, S5 + 1):
-            F[r, s] = 0.0
-        first, count = hd, ln
+        F[r, WT0], F[r, WX0], F[r, WY0] = W[r, newest, 0], W[r, newest, 1], W[r, newest, 2]
+        F[r, S0:S5 + 1] = 0.0
+        for e in range(ln):
+            _window_term(F, W, r, (hd + e) % cap, 1.0)
     else:
-        first, count = pos, 1
-    for e in range(count):
-        k = (first + e) % cap
-        d, u, v = W[r, k, 0] - t0, W[r, k, 1] - x0, W[r, k, 2] - y0
-        F[r, S0] += d
-        F[r, S1] += u
-        F[r, S2] += v
-        F[r, S3] += d * d
-        F[r, S4] += d * u
-        F[r, S5] += d * v
+        _window_term(F, W, r, pos, 1.0)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -539,7 +530,9 @@ def _births_states_merge(F, Z, W, n, t, D, matches, next_id, pp):  # pragma: no 
 
 # what a track reports (float and integer blocks of _retire's output)
 (O_X, O_Y, O_VX, O_VY, O_HEADING, O_FIRST_X, O_FIRST_Y, O_LAST_X, O_LAST_Y, O_LAX, O_LAY, O_LBX, O_LBY) = range(13)
+NOF = 13
 (O_ID, O_COASTING, O_FRAMES, O_HITS, O_WALKING, O_NLEGS, O_FIRST_NS, O_LAST_NS) = range(8)
+NOZ = 8
 
 
 @numba.njit(cache=True, nogil=True)
@@ -574,7 +567,7 @@ def _retire(F, Z, W, n, t, dt, unseen, vis, t0_ns, pp):  # pragma: no cover - co
         elif Z[r, CONFIRMED] and unseen_s <= pp[P_REPORT] and F[r, ABSENT] <= pp[P_ABSENT_REPORT]:
             report[r] = True
             nrep += 1
-    fo, zo = np.empty((nrep + nend, 13)), np.empty((nrep + nend, 8), np.int64)
+    fo, zo = np.empty((nrep + nend, NOF)), np.empty((nrep + nend, NOZ), np.int64)
     a, b = 0, nrep
     for r in range(n):
         if report[r]:
@@ -583,7 +576,7 @@ def _retire(F, Z, W, n, t, dt, unseen, vis, t0_ns, pp):  # pragma: no cover - co
         elif gone[r] and Z[r, CONFIRMED]:
             _report(F, Z, r, fo, zo, b, t0_ns)
             b += 1
-    if nend or gone.any():
+    if gone.any():
         n = _compact(F, Z, W, n, ~gone)
     return fo, zo, nrep, n
 
@@ -617,17 +610,12 @@ class Tracker:
         self.next_id = 1
         self.t: float | None = None
         self.t0_ns: int | None = None
-        self.frame = 0
 
     # --- time: seconds since the first frame, so float64 keeps microseconds ---
     def _sec(self, t_ns: int) -> float:
         if self.t0_ns is None:
             self.t0_ns = int(t_ns)
         return (int(t_ns) - self.t0_ns) * 1e-9
-
-    def _ns(self, t: float) -> int:
-        assert self.t0_ns is not None
-        return self.t0_ns + int(round(t * 1e9))
 
     def _reserve(self, rows: int) -> None:
         cap = self._F.shape[0]
@@ -662,7 +650,6 @@ class Tracker:
         t = self._sec(t_ns)
         dt = 0.0 if self.t is None else t - self.t
         self.t = t
-        self.frame += 1
         D = detections_array(people)
         D, pairs, competing, nr, nc = _stage1(self._F, self._Z, self.n, t, dt, D, p)
         self._reserve(self.n + len(D))  # room for a birth per detection
@@ -693,7 +680,7 @@ class Tracker:
     def flush(self) -> list[TrackOut]:
         """End of input: every confirmed track ends (as deleted now)."""
         rows = np.flatnonzero(self._Z[:self.n, CONFIRMED] != 0)
-        fo, zo = np.empty((rows.size, 13)), np.empty((rows.size, 8), np.int64)
+        fo, zo = np.empty((rows.size, NOF)), np.empty((rows.size, NOZ), np.int64)
         for q, r in enumerate(rows.tolist()):
             _report(self._F, self._Z, r, fo, zo, q, self.t0_ns or 0)
         self.n = 0

@@ -104,7 +104,9 @@ def step(tracker: Tracker, msg: DetectionsFrame) -> tuple[list[TrackOut], list[T
 
 async def main(ctx: ServiceContext) -> int:
     params = Params.from_site(ctx.site)
-    warm_up()  # the tracker's, the clustering's and the visibility kernels, loaded now rather than in a frame
+    # the kernels, loaded now rather than in a frame: the tracker's and the clustering's,
+    # then the visibility test's
+    warm_up()
     fusion.warm_up()
     tracker = Tracker(params.tracking, params.clustering)
     gc.freeze()  # numba's and scipy's objects (~10^5) live as long as the process: out of the collector's sight
