@@ -25,7 +25,7 @@ DETECTIONS_HEADER = "t_ms,x_m,y_m,score"
 
 
 def simulated_site(folder: Path, seconds: float, seed: int = 3) -> Path:
-    return write_scenario(presets.get("hall"), seconds, folder, seed=seed)
+    return write_scenario(presets.get("hall"), seconds, folder, seed=seed, include_poses=True)
 
 
 def log_lines(site_path: Path) -> dict[str, int]:

@@ -39,7 +39,7 @@ from peopleflow.sim.writer import write_scenario
 
 def simulate(folder: Path, seconds: float, seed: int) -> Path:
     t = time.time()
-    site = write_scenario(presets.get("hall"), seconds, folder, seed=seed)
+    site = write_scenario(presets.get("hall"), seconds, folder, seed=seed, include_poses=True)
     print(f"simulated {seconds / 60:g} min of the hall in {time.time() - t:.0f} s")
     t = time.time()
     subprocess.run([sys.executable, "-m", "peopleflow.cli", "calibrate", str(site), "--out",

@@ -8,6 +8,7 @@ import importlib
 import sys
 
 from .config import SiteError
+from .errors import EXIT_USER_ERROR, UserError, print_bug
 
 COMMANDS: dict[str, tuple[str, str]] = {
     # name: (module under peopleflow.commands, one-line help)
@@ -23,6 +24,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("evaluate", "score tracks against ground truth (CLEAR-MOT, detection AP, event F1)"),
     "fake-sensor": ("fake_sensor", "serve a fake SICK or Hokuyo sensor on TCP, with fault injection"),
 }
+# One rule for every command, said in each one's --help.
+PATHS_HELP = ("Paths on the command line are relative to the current folder; paths inside a site file "
+              "are relative to the site file's folder.")
 
 
 def _command_module(name: str):
@@ -40,7 +44,7 @@ def build_parser(load: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="peopleflow", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_module, help_text) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
+        p = sub.add_parser(name, help=help_text, description=f"{help_text}. {PATHS_HELP}")
         if name == load:
             _command_module(name).add_arguments(p)
     return parser
@@ -59,11 +63,14 @@ def main(argv: list[str] | None = None) -> int:
     module = _command_module(args.command)
     try:
         return int(module.main(args) or 0)
-    except SiteError as e:
+    except (UserError, SiteError) as e:
         print(f"peopleflow {args.command}: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
     except KeyboardInterrupt:
         return 130
+    except Exception as e:  # noqa: BLE001 - a bug of ours: the traceback, and where to report it
+        print_bug(f"peopleflow {args.command}", e)
+        return 1
 
 
 if __name__ == "__main__":

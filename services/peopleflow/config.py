@@ -3,12 +3,26 @@
 Everything the services know about a site comes from here. A bad site file is a
 `SiteError` whose text is one line naming the file and what is wrong; the CLI
 prints it and exits with status 2 before anything starts.
+
+The file is strict: `SCHEMA` lists every table and key it may hold, and an unknown
+table or key, a missing required key or a value of the wrong type is an error naming
+the file, the table, the key and the nearest valid name. The keys of the stage tables
+([fusion], [tracking], ...) are the fields of their parameter dataclasses, so a new
+parameter needs no second list here.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
+import functools
+import importlib
+import json
 import math
 import tomllib
+import types
+import typing
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +49,8 @@ SENSOR_MODELS: dict[str, SensorModel] = {
 }
 
 DETECTORS = ("background", "segments")
+FORMATS = ("carmen",)  # `format` of a file: source whose form cannot be told from its lines
+SOURCES = "file:PATH, rosbag:PATH, mcap:PATH, tcp://HOST:PORT, serial://DEVICE or sim"
 # Service names of the graph: a sensor id may not take one (each sensor's driver or replayer is a service named by its id).
 RESERVED_NAMES = ("recorder", "timesync", "fusion", "tracking", "events", "supervisor", "follower")
 
@@ -101,10 +117,17 @@ class BusConfig:
 
 @dataclass(frozen=True)
 class RecorderConfig:
+    """[recorder]: the capture's files (services/recorder.py, io/mcap_writer.py)."""
+
     flush_s: float = 1.0
     rotate_mb: float = 1024.0
     rotate_s: float = 3600.0
     retention_files: int = 0  # 0 keeps all
+    zstd_level: int | None = None  # None: 1 with --fast, 3 otherwise
+    chunk_mb: float = 1.0
+    fsync: bool = False
+    foxglove: bool = True  # write the Foxglove mirror channels
+    foxglove_scan_hz: float = 5.0  # Foxglove scan mirror rate per sensor; 0 mirrors every scan
 
 
 @dataclass(frozen=True)
@@ -135,6 +158,305 @@ class Site:
         return dict(value) if isinstance(value, dict) else {}
 
 
+# ---------------------------------------------------------------- values
+
+
+_BAD = object()  # what _as returns for a value that does not fit
+
+
+def coerce(value: Any, hint: Any) -> Any:
+    """`value` as TOML gave it, checked against the type `hint` of its key and converted.
+
+    TOML has real booleans, numbers and strings, so nothing is guessed: "false" is no
+    boolean (bool("false") is True) and "3" no number. An integer is a number; a number is
+    an integer only when whole. A list stands for a tuple of its length. ValueError says
+    what was expected and what was given.
+    """
+    out = _as(value, hint)
+    if out is _BAD:
+        raise ValueError(f"expected {_describe(hint)}, got {_show(value)}")
+    return out
+
+
+def _as(value: Any, hint: Any) -> Any:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        # `X | None`: TOML has no null, so a key that is present must be an X
+        for a in args:
+            if a is not type(None) and (out := _as(value, a)) is not _BAD:
+                return out
+        return _BAD
+    if origin is typing.Literal:
+        return value if value in args and type(value) in {type(a) for a in args} else _BAD
+    if hint is bool:
+        return value if isinstance(value, bool) else _BAD
+    if isinstance(value, bool):
+        return _BAD  # a bool is an int to Python, never a number, string or list here
+    if hint is int:
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        return value if isinstance(value, int) else _BAD
+    if hint is float:
+        return float(value) if isinstance(value, int | float) else _BAD
+    if hint is str:
+        return value if isinstance(value, str) else _BAD
+    if hint is Path:
+        return Path(value) if isinstance(value, str) and value else _BAD
+    if hint in (list, tuple) or origin in (list, tuple):
+        if not isinstance(value, list):
+            return _BAD
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                return _BAD
+            out = [_as(v, a) for v, a in zip(value, args, strict=True)]
+        else:
+            out = [_as(v, args[0] if args else Any) for v in value]
+        if any(o is _BAD for o in out):
+            return _BAD
+        return tuple(out) if tuple in (hint, origin) else out
+    if dict in (hint, origin):
+        return value if isinstance(value, dict) else _BAD
+    raise TypeError(f"no site-file rule for the type {hint!r}")
+
+
+_TYPE_NAMES = {bool: ("true or false", "booleans"), int: ("an integer", "integers"), float: ("a number", "numbers"),
+               str: ("a string", "strings"), Path: ("a path", "paths")}
+
+
+def _describe(hint: Any, plural: bool = False) -> str:
+    """What a type reads as in a message: "a list of 2 numbers"."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a, plural) for a in args if a is not type(None))
+    if hint in _TYPE_NAMES:
+        return _TYPE_NAMES[hint][plural]
+    if origin is typing.Literal:
+        return "one of " + ", ".join(json.dumps(a) for a in args)
+    if hint in (list, tuple) or origin in (list, tuple):
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            kinds = {_describe(a, True) for a in args}
+            inner = f"{len(args)} {kinds.pop()}" if len(kinds) == 1 else ", ".join(_describe(a) for a in args)
+        else:
+            inner = _describe(args[0], True) if args else "values"
+        return f"{'lists' if plural else 'a list'} of {inner}"
+    if dict in (hint, origin):
+        return "tables" if plural else "a table"
+    return "values" if plural else "a value"
+
+
+def _show(value: Any) -> str:
+    """A value as TOML writes it (a string keeps its quotes: "false" is not false)."""
+    if isinstance(value, dict):
+        return "a table"
+    try:
+        text = json.dumps(value)
+    except (TypeError, ValueError):  # dates and times
+        text = str(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+@functools.cache
+def field_types(cls: type) -> Mapping[str, Any]:
+    """The keys a parameter dataclass takes from a site table, with their types.
+
+    A dict field is the class's catch-all (DriverOptions.extra), not a key.
+    """
+    hints = typing.get_type_hints(cls)
+    return types.MappingProxyType({
+        f.name: hints[f.name] for f in dataclasses.fields(cls)
+        if f.init and dict not in (hints[f.name], typing.get_origin(hints[f.name]))
+    })
+
+
+def _build(cls: type, tab: Mapping[str, Any]) -> dict[str, Any]:
+    """Keyword arguments of `cls` from a table the schema has checked."""
+    hints = field_types(cls)
+    return {k: coerce(v, hints[k]) for k, v in tab.items()}
+
+
+# ---------------------------------------------------------------- the schema
+
+
+@dataclass(frozen=True)
+class Table:
+    """What one table of the site file takes.
+
+    `keys` maps a key to its type, or to a Table for an inline table or a sub-table.
+    `classes` add the fields of parameter dataclasses, given as "module:Class" or the class
+    itself; a module is imported only when the table holds a key `keys` does not name (the
+    stage modules load numba and scipy, which most processes reading a site never need).
+    """
+
+    keys: Mapping[str, Any] = field(default_factory=dict)
+    classes: tuple[str | type, ...] = ()
+    required: Mapping[str, str] = field(default_factory=dict)  # key -> what it takes, for the message
+    name_key: str | None = None  # [[table]], an array of tables: the key that names an item in messages
+    by_sensor: bool = False  # sub-tables named by sensor id take the same keys ([driver.<id>])
+
+    def accepted(self, tab: Mapping[str, Any]) -> dict[str, Any]:
+        """The keys this table takes (its classes resolved only when `tab` needs them)."""
+        keys = dict(self.keys)
+        if self.classes and any(k not in keys for k in tab):
+            for ref in self.classes:
+                keys.update(field_types(_resolve(ref)))
+        return keys
+
+
+def _resolve(ref: str | type) -> type:
+    if isinstance(ref, type):
+        return ref
+    module, _, name = ref.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+SIM_SENSOR_KEYS = {"time_offset_ms": float, "drift_ppm": float}  # sim/sitefile.py; source = "sim" only
+
+SENSOR = Table(
+    {
+        "id": str, "model": str, "source": str,
+        "pose": Table({"x": float, "y": float, "yaw": float}),
+        "beams": int, "angle_min_deg": float, "angle_increment_deg": float, "range_max": float, "units": str,
+        "topic": str, "odom_topic": str, "base_frame": str,  # rosbag
+        "protocol": str,  # SICK
+        # A detector with keys of its own (interfaces.md section 5 plans `detector = "boosted"`
+        # with `model = "PATH"`, which `model` above already means otherwise) adds them here and
+        # _parse_sensor decides by `detector` which meaning a key has.
+        "detector": str,
+        "format": str,
+        **SIM_SENSOR_KEYS,
+    },
+    required={"id": "a word of letters, digits, '-' and '_'",
+              "model": f"expected one of {', '.join(SENSOR_MODELS)}",
+              "source": f"expected {SOURCES}"},
+    name_key="id",
+)
+
+PORTAL = Table(
+    {
+        "name": str, "polygon": list[tuple[float, float]],
+        # the simulator's (sim/sitefile.py): where people appear and walk in, how often they use it
+        "spawn": tuple[float, float], "mouth": tuple[float, float], "weight": float,
+    },
+    required={"name": "a string", "polygon": "a list of [x, y] points"},
+    name_key="name",
+)
+
+SIM = Table({  # the simulator's world and crowd (sim/sitefile.py)
+    "walls": list[tuple[float, float, float, float]], "polylines": list[list[tuple[float, float]]],
+    "boxes": list[tuple[float, float, float, float]], "pillars": list[tuple[float, float, float]],
+    "walkable": list[tuple[float, float, float, float]],
+    "arrivals_per_min": float, "group_prob": float, "stop_prob": float, "via_prob": float, "warmup_s": float,
+    "stop_s": tuple[float, float], "stop_spots": list[tuple[float, float]], "walk_speed": tuple[float, float],
+    "start_epoch_ms": int, "ts_form": str, "log_form": str,
+})
+
+_A = "peopleflow.algorithms."
+SCHEMA: dict[str, Table] = {
+    "site": Table({"name": str}, required={"name": "letters, digits, '-' and '_'; used in bus keys"}),
+    "sensor": SENSOR,
+    "portal": PORTAL,
+    "calibration": Table({"file": str}, ("peopleflow.calibration:CalibrationParams",)),
+    "bus": Table(classes=(BusConfig,)),
+    "recorder": Table(classes=(RecorderConfig,)),
+    # [fusion] is FusionParams; make_detector reads its sub-tables
+    "fusion": Table({"foreground": Table(classes=(_A + "foreground:ForegroundParams", _A + "detectors:BackgroundParams")),
+                     "segments": Table(classes=(_A + "segments:SegmentParams",))},
+                    (_A + "fusion:FusionParams",)),
+    "clustering": Table(classes=(_A + "people:ClusterParams",)),
+    "tracking": Table(classes=(_A + "tracker:TrackerParams",)),
+    "events": Table(classes=(_A + "events:EventParams",)),
+    "timesync": Table(classes=("peopleflow.services.timesync:TimesyncParams",)),
+    "driver": Table(classes=("peopleflow.drivers.common:DriverOptions",), by_sensor=True),
+    "sim": SIM,
+}
+
+Fail = Callable[[str], SiteError]
+
+
+def _suggest(name: str, valid: Iterable[str], show: Callable[[str], str] = repr) -> str:
+    """'did you mean ...?' with the nearest valid name, else the valid names."""
+    valid = list(valid)
+    close = difflib.get_close_matches(name, valid, n=1)
+    if close:
+        return f"did you mean {show(close[0])}?"
+    return "expected one of " + ", ".join(map(show, valid)) if valid else "none expected here"
+
+
+def _table_name(name: str) -> str:
+    return f"[[{name}]]" if name in SCHEMA and SCHEMA[name].name_key else f"[{name}]"
+
+
+def _item_label(name: str, item: Any, i: int) -> str:
+    """An item of an array table, named by its id or name, else by its place."""
+    key = SCHEMA[name].name_key
+    label = item.get(key) if isinstance(item, dict) and key else None
+    return f"[[{name}]] {label!r}:" if isinstance(label, str) and label else f"[[{name}]] #{i + 1}:"
+
+
+def _sub(label: str, key: str) -> str:
+    """A table inside another: [fusion.foreground], or "[[sensor]] 'a': pose:" inside an item."""
+    return f"{label} {key}:" if label.endswith(":") else f"[{label[1:-1]}.{key}]"
+
+
+def _check_table(tab: Mapping[str, Any], spec: Table, label: str, fail: Fail,
+                 sensor_ids: Iterable[str] = ()) -> None:
+    # Unknown keys first: a misspelt key is why a required one looks missing.
+    accepted = spec.accepted(tab)
+    for key, value in tab.items():
+        if key in accepted:
+            continue
+        if not (spec.by_sensor and isinstance(value, dict)):
+            raise fail(f"{label} unknown key {key!r} ({_suggest(key, accepted)})")
+        if key not in sensor_ids:
+            raise fail(f"{label} unknown sensor {key!r} ({_suggest(key, sensor_ids)})")
+    for key, value in tab.items():
+        hint = accepted.get(key)
+        if hint is None:  # [driver.<sensor id>]: the table's own keys again
+            _check_table(value, dataclasses.replace(spec, by_sensor=False), _sub(label, key), fail)
+        elif isinstance(hint, Table):
+            if not isinstance(value, dict):
+                raise fail(f"{label} {key}: expected a table, got {_show(value)}")
+            _check_table(value, hint, _sub(label, key), fail)
+        else:
+            try:
+                coerce(value, hint)
+            except ValueError as e:
+                raise fail(f"{label} {key}: {e}") from None
+    for key, what in spec.required.items():
+        if key not in tab:
+            raise fail(f"{label} missing key {key!r} ({what})")
+
+
+def _check_schema(raw: Mapping[str, Any], fail: Fail) -> None:
+    """Every table and key of a parsed site file against SCHEMA; raises `fail(message)`."""
+    for name, value in raw.items():
+        if name in SCHEMA:
+            continue
+        if not isinstance(value, dict | list):
+            raise fail(f"key {name!r} is outside any table (keys go below a table such as [site])")
+        shown = f"[[{name}]]" if isinstance(value, list) else f"[{name}]"
+        raise fail(f"unknown table {shown} ({_suggest(name, SCHEMA, _table_name)})")
+    sensors = raw.get("sensor")
+    ids = [s["id"] for s in sensors if isinstance(s, dict) and isinstance(s.get("id"), str)] \
+        if isinstance(sensors, list) else []
+    for name, value in raw.items():
+        spec = SCHEMA[name]
+        if spec.name_key:
+            if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+                raise fail(f"{_table_name(name)} must be an array of tables (each one starts with [[{name}]])")
+            for i, item in enumerate(value):
+                _check_table(item, spec, _item_label(name, item, i), fail)
+        elif not isinstance(value, dict):
+            raise fail(f"[{name}] must be a table, got {_show(value)}")
+        else:
+            _check_table(value, spec, f"[{name}]", fail, ids)
+
+
+# ---------------------------------------------------------------- reading
+
+
 def load_site(path: str | Path, check_files: bool = True) -> Site:
     """Read and check a site file. Raises SiteError with a one-line message."""
     p = Path(path)
@@ -150,21 +472,22 @@ def load_site(path: str | Path, check_files: bool = True) -> Site:
 
 
 def parse_site(raw: dict[str, Any], path: Path | None, check_files: bool = True) -> Site:
+    """A Site from a parsed site file; SiteError names the file and what is wrong."""
     where = str(path) if path else "<site>"
     folder = path.resolve().parent if path else Path.cwd()
 
     def fail(msg: str) -> SiteError:
         return SiteError(f"{where}: {msg}")
 
-    site_tab = raw.get("site")
-    if not isinstance(site_tab, dict) or not isinstance(site_tab.get("name"), str) or not site_tab["name"]:
-        raise fail("missing [site] name")
-    name = site_tab["name"]
-    if not all(c.isalnum() or c in "-_" for c in name):
-        raise fail(f"site name {name!r} may only hold letters, digits, '-' and '_' (it is used in bus keys)")
+    _check_schema(raw, fail)
+    if "site" not in raw:
+        raise fail("missing [site] table (its name is used in bus keys)")
+    name = raw["site"]["name"]
+    if not name or not all(c.isalnum() or c in "-_" for c in name):
+        raise fail(f"[site] name {name!r}: a site name may only hold letters, digits, '-' and '_' (it is used in bus keys)")
 
     sensors_raw = raw.get("sensor")
-    if not isinstance(sensors_raw, list) or not sensors_raw:
+    if not sensors_raw:
         raise fail("no [[sensor]] defined")
     sensors = []
     seen: set[str] = set()
@@ -175,45 +498,21 @@ def parse_site(raw: dict[str, Any], path: Path | None, check_files: bool = True)
         seen.add(sensors[-1].id)
 
     portals = []
-    for i, prt in enumerate(raw.get("portal", []) or []):
-        if not isinstance(prt, dict) or "name" not in prt or "polygon" not in prt:
-            raise fail(f"portal #{i + 1} needs name and polygon")
-        try:
-            poly = tuple((float(a), float(b)) for a, b in prt["polygon"])
-        except (TypeError, ValueError):
-            raise fail(f"portal {prt.get('name')!r}: polygon must be a list of [x, y] pairs") from None
+    for prt in raw.get("portal", []):
+        poly = tuple((float(a), float(b)) for a, b in prt["polygon"])
         if len(poly) < 3:
-            raise fail(f"portal {prt['name']!r}: polygon needs at least 3 points")
-        portals.append(Portal(str(prt["name"]), poly))
+            raise fail(f"[[portal]] {prt['name']!r}: polygon needs at least 3 points")
+        portals.append(Portal(prt["name"], poly))
 
-    cal_tab = raw.get("calibration", {}) or {}
-    cal_file = folder / cal_tab["file"] if isinstance(cal_tab, dict) and "file" in cal_tab else None
+    cal_tab = raw.get("calibration", {})
+    cal_file = folder / cal_tab["file"] if "file" in cal_tab else None
 
-    bus_tab = raw.get("bus", {}) or {}
-    try:
-        bus = BusConfig(
-            mode=str(bus_tab.get("mode", "peer")),
-            endpoint=str(bus_tab.get("endpoint", BusConfig.endpoint)),
-            connect=tuple(bus_tab.get("connect", ())),
-            listen=tuple(bus_tab.get("listen", ())),
-            multicast_scouting=bool(bus_tab.get("multicast_scouting", False)),
-            config_file=(folder / bus_tab["config_file"]) if "config_file" in bus_tab else None,
-        )
-    except (TypeError, ValueError) as e:
-        raise fail(f"[bus]: {e}") from None
+    bus_kw = _build(BusConfig, raw.get("bus", {}))
+    if "config_file" in bus_kw:
+        bus_kw["config_file"] = folder / bus_kw["config_file"]
+    bus = BusConfig(**bus_kw)
     if bus.mode not in ("peer", "client", "router"):
         raise fail(f"[bus] mode {bus.mode!r}: expected peer, client or router")
-
-    rec_tab = raw.get("recorder", {}) or {}
-    try:
-        recorder = RecorderConfig(
-            flush_s=float(rec_tab.get("flush_s", 1.0)),
-            rotate_mb=float(rec_tab.get("rotate_mb", 1024.0)),
-            rotate_s=float(rec_tab.get("rotate_s", 3600.0)),
-            retention_files=int(rec_tab.get("retention_files", 0)),
-        )
-    except (TypeError, ValueError) as e:
-        raise fail(f"[recorder]: {e}") from None
 
     return Site(
         name=name,
@@ -223,60 +522,60 @@ def parse_site(raw: dict[str, Any], path: Path | None, check_files: bool = True)
         portals=tuple(portals),
         calibration_file=cal_file,
         bus=bus,
-        recorder=recorder,
+        recorder=RecorderConfig(**_build(RecorderConfig, raw.get("recorder", {}))),
         sections={k: v for k, v in raw.items() if k not in ("site", "sensor", "portal")},
     )
 
 
-def _parse_sensor(s: Any, i: int, folder: Path, fail, check_files: bool) -> Sensor:
-    if not isinstance(s, dict):
-        raise fail(f"sensor #{i + 1} is not a table")
-    sid = s.get("id")
-    if not isinstance(sid, str) or not sid or not all(c.isalnum() or c in "-_" for c in sid):
-        raise fail(f"sensor #{i + 1}: id must be a non-empty word of letters, digits, '-' or '_'")
+def _parse_sensor(s: dict[str, Any], i: int, folder: Path, fail: Fail, check_files: bool) -> Sensor:
+    # keys and types are checked (check_schema); what is left is what the values mean
+    sid = s["id"]
+    if not sid or not all(c.isalnum() or c in "-_" for c in sid):
+        raise fail(f"[[sensor]] #{i + 1}: id {sid!r} must be a non-empty word of letters, digits, '-' or '_'")
+    label = f"[[sensor]] {sid!r}:"
     if sid in RESERVED_NAMES:
-        raise fail(f"sensor {sid!r}: that id is the name of a service; choose another")
-    model_name = s.get("model")
+        raise fail(f"{label} that id is the name of a service; choose another")
+    model_name = s["model"]
     if model_name not in SENSOR_MODELS:
-        raise fail(f"sensor {sid!r}: unknown sensor model {model_name!r} (expected one of {', '.join(SENSOR_MODELS)})")
+        raise fail(f"{label} unknown sensor model {model_name!r} ({_suggest(model_name, SENSOR_MODELS)})")
     model = SENSOR_MODELS[model_name]
-    source = s.get("source")
-    if not isinstance(source, str) or not source:
-        raise fail(f"sensor {sid!r}: missing source")
+    source = s["source"]
+    if not source:
+        raise fail(f"{label} empty source (expected {SOURCES})")
 
     kind, path, host, port = _parse_source(source, sid, folder, fail)
     if check_files and kind in ("file", "rosbag", "mcap") and not path.exists():
-        raise fail(f"sensor {sid!r}: source file not found: {path}")
-    if kind == "rosbag" and not s.get("topic"):
-        raise fail(f"sensor {sid!r}: a rosbag source needs topic")
+        raise fail(f"{label} source file not found: {path}")
+    topic = s.get("topic")
+    if kind == "rosbag" and not topic and check_files:
+        topic = _only_laserscan_topic(path, label, fail)
+    sim_only = [k for k in SIM_SENSOR_KEYS if k in s]
+    if sim_only and kind != "sim":
+        raise fail(f"{label} {sim_only[0]} is for simulated sensors only (source = \"sim\"); "
+                   "a recorded or live sensor's clock offset is found by calibrate and timesync")
 
-    pose = None
     if "pose" in s:
-        try:
-            pose = Pose(float(s["pose"].get("x", 0.0)), float(s["pose"].get("y", 0.0)), float(s["pose"].get("yaw", 0.0)))
-        except (AttributeError, TypeError, ValueError):
-            raise fail(f"sensor {sid!r}: pose must be {{ x = .., y = .., yaw = .. }}") from None
-    elif i == 0:
-        pose = Pose()
+        pose: Pose | None = Pose(**{k: float(v) for k, v in s["pose"].items()})
+    else:
+        pose = Pose() if i == 0 else None  # the reference defines the site frame; others are calibrated
 
-    try:
-        beams = int(s.get("beams", model.beams))
-        angle_min = math.radians(float(s.get("angle_min_deg", model.angle_min_deg)))
-        angle_inc = math.radians(float(s.get("angle_increment_deg", model.angle_increment_deg)))
-        range_max = float(s.get("range_max", model.range_max_m))
-    except (TypeError, ValueError) as e:
-        raise fail(f"sensor {sid!r}: {e}") from None
-    units = str(s.get("units", model.units))
+    beams = int(s.get("beams", model.beams))
+    angle_min = math.radians(s.get("angle_min_deg", model.angle_min_deg))
+    angle_inc = math.radians(s.get("angle_increment_deg", model.angle_increment_deg))
+    range_max = float(s.get("range_max", model.range_max_m))
+    units = s.get("units", model.units)
     if units not in ("mm", "m", "auto"):
-        raise fail(f"sensor {sid!r}: units {units!r}: expected mm or m")
-    protocol = str(s.get("protocol", "cola-a"))
+        raise fail(f"{label} units {units!r}: expected mm, m or auto")
+    protocol = s.get("protocol", "cola-a")
     if protocol not in ("cola-a", "cola-b"):
-        raise fail(f"sensor {sid!r}: protocol {protocol!r}: expected cola-a or cola-b")
+        raise fail(f"{label} protocol {protocol!r}: expected cola-a or cola-b")
     odom_topic = s.get("odom_topic")
-    detector = str(s.get("detector", "segments" if odom_topic else "background"))
+    detector = s.get("detector", "segments" if odom_topic else "background")
     if detector not in DETECTORS:
-        raise fail(f"sensor {sid!r}: detector {detector!r}: expected one of {', '.join(DETECTORS)}")
+        raise fail(f"{label} detector {detector!r}: expected one of {', '.join(DETECTORS)}")
     fmt = s.get("format")
+    if fmt is not None and fmt not in FORMATS:
+        raise fail(f"{label} format {fmt!r}: expected {', '.join(FORMATS)}")
     if fmt is None and path is not None and kind == "file" and (".log" in path.name or path.name.endswith(".clf")):
         fmt = "carmen"
     return Sensor(
@@ -293,33 +592,47 @@ def _parse_sensor(s: Any, i: int, folder: Path, fail, check_files: bool) -> Sens
         angle_increment=angle_inc,
         range_max=range_max,
         units=units,
-        topic=s.get("topic"),
+        topic=topic,
         odom_topic=odom_topic,
-        base_frame=str(s.get("base_frame", "base_link")).lstrip("/"),
+        base_frame=s.get("base_frame", "base_link").lstrip("/"),
         protocol=protocol,
         detector=detector,
         fmt=fmt,
     )
 
 
-def _parse_source(source: str, sid: str, folder: Path, fail):
+def _only_laserscan_topic(path: Path, label: str, fail: Fail) -> str:
+    """A bag's one LaserScan topic, for a sensor that names none (read from the bag's index)."""
+    from .io.rosbag import laserscan_topics
+
+    try:
+        topics = laserscan_topics(path)
+    except Exception as e:  # noqa: BLE001 - rosbags has its own errors for files that are no bags
+        raise fail(f"{label} cannot read the bag {path}: {e}") from None
+    if len(topics) != 1:
+        raise fail(f"{label} the bag has {len(topics)} LaserScan topics ({', '.join(topics) or 'none'}); "
+                   "name one with topic = \"...\"")
+    return topics[0]
+
+
+def _parse_source(source: str, sid: str, folder: Path, fail: Fail):
     if source == "sim":
         return "sim", None, None, None
     for prefix, kind in (("file:", "file"), ("rosbag:", "rosbag"), ("mcap:", "mcap")):
         if source.startswith(prefix):
             rel = source[len(prefix):]
             if not rel:
-                raise fail(f"sensor {sid!r}: empty path in source {source!r}")
+                raise fail(f"[[sensor]] {sid!r}: empty path in source {source!r}")
             return kind, (folder / rel).resolve(), None, None
     if source.startswith("tcp://"):
         hostport = source[len("tcp://"):]
         host, _, port = hostport.rpartition(":")
         if not host or not port.isdigit():
-            raise fail(f"sensor {sid!r}: source {source!r}: expected tcp://HOST:PORT")
+            raise fail(f"[[sensor]] {sid!r}: source {source!r}: expected tcp://HOST:PORT")
         return "tcp", None, host, int(port)
     if source.startswith("serial://"):
         dev = source[len("serial://"):]
         if not dev:
-            raise fail(f"sensor {sid!r}: source {source!r}: expected serial://DEVICE")
+            raise fail(f"[[sensor]] {sid!r}: source {source!r}: expected serial://DEVICE")
         return "serial", Path(dev), None, None
-    raise fail(f"sensor {sid!r}: source {source!r}: expected file:PATH, rosbag:PATH, mcap:PATH, tcp://HOST:PORT, serial://DEVICE or sim")
+    raise fail(f"[[sensor]] {sid!r}: source {source!r}: expected {SOURCES}")

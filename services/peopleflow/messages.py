@@ -1,6 +1,8 @@
 """Messages: msgpack encoding checked against the JSON Schemas in `schemas/`.
 
-`schemas/<kind>.json` is the one definition of each message kind; the recorder
+`schemas/<kind>.json` is the one definition of each message kind, installed with the
+code as the package `peopleflow.schemas` and read through importlib.resources (from the
+checkout in an editable install, from site-packages otherwise); the recorder
 writes the same text into MCAP files. Every message is a msgpack map with the
 envelope `kind`, `v` (schema version), `source`, `seq` and `stamp_ns`.
 
@@ -15,7 +17,7 @@ import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
-from pathlib import Path
+from importlib.resources import files
 from typing import Any, TypeVar
 
 import fastjsonschema
@@ -24,7 +26,7 @@ import numpy as np
 
 SCHEMA_VERSION = 1
 T = TypeVar("T")
-SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
+SCHEMA_DIR = files("peopleflow.schemas")  # schemas/ of the repository (pyproject.toml maps it)
 
 
 class MessageError(ValueError):
@@ -41,15 +43,15 @@ class Schema:
 
 @cache
 def kinds() -> tuple[str, ...]:
-    return tuple(sorted(p.stem for p in SCHEMA_DIR.glob("*.json")))
+    return tuple(sorted(p.name.removesuffix(".json") for p in SCHEMA_DIR.iterdir()
+                        if p.name.endswith(".json") and p.is_file()))
 
 
 @cache
 def schema(kind: str) -> Schema:
-    path = SCHEMA_DIR / f"{kind}.json"
-    if not path.exists():
+    if kind not in kinds():
         raise MessageError(f"unknown message kind {kind!r}")
-    text = path.read_text(encoding="utf-8")
+    text = SCHEMA_DIR.joinpath(f"{kind}.json").read_text(encoding="utf-8")
     doc = json.loads(text)
     binary = frozenset(k for k, v in doc.get("properties", {}).items() if v.get("x-msgpack") == "bin")
     return Schema(kind, text, binary, fastjsonschema.compile(doc))

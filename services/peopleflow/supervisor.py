@@ -12,25 +12,34 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import graph
+from . import graph, messages
 from .bus import ENV_ENDPOINT, Bus, endpoint_for
 from .config import Site, SiteError
+from .errors import EXIT_USER_ERROR
 
 ENV_SUPERVISOR = "PEOPLEFLOW_SUPERVISOR_PID"  # tells a service who started it (commands/service.py)
 
 STOP_GRACE_S = 10.0
 RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 5.0, 10.0, 30.0)
-MAX_RESTARTS = 8
+# Live: a service may fail this often within any hour; a site that runs for months
+# survives its ninth crash as long as the crashes are spread out.
+MAX_FAILURES_PER_HOUR = 8
+FAILURE_WINDOW_S = 3600.0
+# A replay: a service that fails the same way twice within this long of its start
+# will fail so a third time; the run ends instead of looping.
+AT_START_S = 60.0
 RECORDER_CLOSE_S = 20.0
 
 
@@ -42,8 +51,21 @@ class Child:
     restarts: int = 0
     next_start: float = 0.0
     exit_code: int | None = None
-    finished: bool = False  # exited by itself with status 0
+    finished: bool = False  # exited by itself with status 0, or given up
     started_at: float = 0.0
+    failures: list[float] = field(default_factory=list)  # times of failures within the last hour
+    last_failure: str | None = None  # why it failed last, when that was at start
+    given_up: str | None = None  # why it was given up on
+    stopped: bool = False  # ended by the run (SIGTERM), not by itself
+
+    def state(self) -> str:
+        if self.given_up:
+            return "given up"
+        if self.stopped:
+            return "stopped"
+        if self.exit_code == 0:
+            return "done"
+        return "running" if self.exit_code is None else f"exit {self.exit_code}"
 
 
 @dataclass
@@ -105,6 +127,10 @@ class Supervisor:
         self.status: dict[str, dict[str, Any]] = {}
         self.stop_requested = asyncio.Event()
         self.endpoint = endpoint_for(site.bus)
+        self.rc = 0
+        self.fatal = False  # a failure that ends the run
+        self.bus: Bus | None = None
+        self._status_seq = 0
 
     def _argv(self, name: str, t0_ns: int | None, start_at: float, offsets: dict[str, float]) -> list[str]:
         o = self.options
@@ -147,6 +173,7 @@ class Supervisor:
                 loop.add_signal_handler(sig, self.stop_requested.set)
 
         async with Bus(site, "supervisor", listen=True) as bus:
+            self.bus = bus
             watch = bus.subscribe(bus.keys.status("*"))
             events = bus.subscribe(bus.keys.events("*"))
             watchers = [asyncio.ensure_future(self._watch(watch)), asyncio.ensure_future(self._watch(events))]
@@ -158,6 +185,8 @@ class Supervisor:
             await self._stop_all()
             for w in watchers:
                 w.cancel()
+            self.bus = None
+        shutil.rmtree(Path(tempfile.gettempdir()) / f"peopleflow-run-{os.getpid()}", ignore_errors=True)  # services' tracebacks
         return rc
 
     async def _watch(self, sub) -> None:
@@ -171,16 +200,15 @@ class Supervisor:
         o = self.options
         deadline = time.time() + o.duration if o.duration else None
         recorder = self.children[graph.RECORDER]
-        rc = 0
         producers_done_at = None
         while True:
             if self.stop_requested.is_set():
-                return 130 if not finite else 0
+                return 130 if not finite else self.rc
             if deadline and time.time() > deadline:
-                return 0
+                return self.rc
             for child in self.children.values():
                 if child.proc is None:
-                    if time.time() >= child.next_start:
+                    if not child.finished and time.time() >= child.next_start:
                         self._spawn(child)
                     continue
                 code = child.proc.poll()
@@ -190,28 +218,75 @@ class Supervisor:
                 if code == 0:
                     child.finished = True
                     continue
-                if child.restarts >= MAX_RESTARTS:
-                    print(f"peopleflow run: service {child.name} failed {child.restarts + 1} times (exit {code}); giving up on it", file=sys.stderr)
-                    child.finished = True
-                    rc = 1
-                    continue
-                delay = RESTART_BACKOFF_S[min(child.restarts, len(RESTART_BACKOFF_S) - 1)]
-                print(f"peopleflow run: service {child.name} exited with status {code}; restarting in {delay:g} s", file=sys.stderr)
-                child.restarts += 1
-                if "--resume" not in child.argv:
-                    child.argv.append("--resume")  # a restarted service continues its outputs
-                child.proc = None
-                child.next_start = time.time() + delay
+                self._failed(child, code, finite)
+            if self.fatal:
+                return self.rc
             if finite and recorder.finished:
-                return rc
+                return self.rc
             producers = [self.children[n] for n in graph.producers(self.site, o.graph)]
             if finite and all(c.finished for c in producers) and not recorder.finished:
                 # Every producer is done: give the recorder a bounded time to see the ends and close.
                 producers_done_at = producers_done_at or time.time()
                 if time.time() - producers_done_at > RECORDER_CLOSE_S:
                     print("peopleflow run: recorder did not finish after every stream ended; stopping it", file=sys.stderr)
-                    return rc
+                    return self.rc
             await asyncio.sleep(0.05)
+
+    def _failed(self, child: Child, code: int, finite: bool) -> None:
+        """A service exited with an error: restart it with back-off, or give up on it."""
+        now = time.time()
+        reason = self._reason(child, code)
+        child.proc = None
+        # Killed from outside (an operator, the OOM killer) is no sign it would fail again.
+        at_start = now - child.started_at < AT_START_S and code not in (-signal.SIGKILL, -signal.SIGTERM)
+        child.failures = [t for t in child.failures if now - t < FAILURE_WINDOW_S] + [now]
+        repeated = at_start and reason == child.last_failure
+        child.last_failure = reason if at_start else None
+        if child.name == graph.RECORDER and code == EXIT_USER_ERROR:
+            self._give_up(child, reason, fatal=True)  # nothing the run does would be kept
+        elif finite and repeated:
+            self._give_up(child, f"failed twice at start: {reason}", fatal=True)
+        elif len(child.failures) > MAX_FAILURES_PER_HOUR:
+            self._give_up(child, f"failed {len(child.failures)} times within an hour; last: {reason}", fatal=finite)
+        else:
+            delay = RESTART_BACKOFF_S[min(len(child.failures) - 1, len(RESTART_BACKOFF_S) - 1)]
+            print(f"peopleflow run: service {child.name} failed ({reason}); restarting in {delay:g} s", file=sys.stderr)
+            child.restarts += 1
+            if "--resume" not in child.argv:
+                child.argv.append("--resume")  # a restarted service continues its outputs
+            child.next_start = now + delay
+        self._publish_own_status()
+
+    def _reason(self, child: Child, code: int) -> str:
+        """Why a service failed: its last status said, if that came from this process."""
+        st = self.status.get(child.name, {})
+        pid = st.get("counters", {}).get("pid")
+        if st.get("state") == "error" and st.get("message") and pid == child.proc.pid:
+            return str(st["message"])
+        if code < 0:
+            with contextlib.suppress(ValueError):
+                return f"killed by {signal.Signals(-code).name}"
+        return f"exit status {code}"
+
+    def _give_up(self, child: Child, why: str, fatal: bool) -> None:
+        child.given_up, child.finished = why, True
+        self.rc = 1
+        ends = "; ending the run" if fatal else ""
+        print(f"peopleflow run: giving up on service {child.name}: {why}{ends}", file=sys.stderr, flush=True)
+        self.fatal = self.fatal or fatal
+
+    def _publish_own_status(self) -> None:
+        """The supervisor's view on the bus: restarts and the services given up on."""
+        if self.bus is None:
+            return
+        given_up = {c.name: c.given_up for c in self.children.values() if c.given_up}
+        counters = {"restarts": sum(c.restarts for c in self.children.values()), "given_up": len(given_up)}
+        message = "; ".join(f"{n} given up: {why}" for n, why in given_up.items())
+        self._status_seq += 1
+        with contextlib.suppress(Exception):  # status is best effort
+            self.bus.publisher(self.bus.keys.status("supervisor")).put(messages.make(
+                "status", "supervisor", self._status_seq, time.time_ns(), service="supervisor",
+                state="degraded" if given_up else "running", message=message, counters=counters))
 
     async def _stop_all(self) -> None:
         """Sensors first, then the stages, the recorder last."""
@@ -225,6 +300,10 @@ class Supervisor:
     async def _stop(self, names: list[str]) -> None:
         procs = [self.children[n].proc for n in names if self.children[n].proc is not None]
         live = [p for p in procs if p.poll() is None]
+        for n in names:
+            c = self.children[n]
+            if c.proc is not None and c.proc.poll() is None:
+                c.stopped = True
         for p in live:
             p.send_signal(signal.SIGTERM)
         deadline = time.time() + STOP_GRACE_S
@@ -245,6 +324,8 @@ class Supervisor:
         for name, child in self.children.items():
             st = self.status.get(name, {})
             counters = st.get("counters", {})
-            shown = ", ".join(f"{k}={v}" for k, v in counters.items() if not isinstance(v, float) or v == v)
-            lines.append(f"  {name:<10} exit={child.exit_code} restarts={child.restarts} {st.get('state', '?'):<8} {shown}")
+            shown = ", ".join(f"{k}={v}" for k, v in counters.items() if k not in ("pid", "last_stamp_ns") and (not isinstance(v, float) or v == v))
+            lines.append(f"  {name:<10} {child.state():<9} restarts={child.restarts} {shown}")
+            if child.given_up:
+                lines.append(f"  {'':<10} given up: {child.given_up}")
         return lines

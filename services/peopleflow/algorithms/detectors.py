@@ -127,7 +127,7 @@ class BackgroundDetector:
     def detect(self, ranges: np.ndarray, angles: np.ndarray) -> Detection:
         r = np.asarray(ranges, dtype=np.float32)
         if self.model is not None and len(self.model.mean) != len(r):
-            raise ValueError(f"scan has {len(r)} beams, background model {len(self.model.mean)}")
+            raise fg.ScanMismatch(f"scan has {len(r)} beams, background model {len(self.model.mean)}")
         if self.model is None:
             self._learning.append(r.copy())
             if len(self._learning) >= self.bg.learn_scans:

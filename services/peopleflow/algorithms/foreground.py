@@ -30,13 +30,17 @@ class ForegroundParams:
     range_min_m: float = 0.05  # returns nearer than this are the sensor's own housing
 
 
+class ScanMismatch(ValueError):
+    """A scan that does not fit the sensor's model (another beam count): bad input, not a bug."""
+
+
 def threshold_mask(ranges: np.ndarray, mean: np.ndarray, std: np.ndarray, p: ForegroundParams) -> np.ndarray:
     """Beams nearer than the background by the threshold (before the blob filter)."""
     r = np.asarray(ranges, dtype=np.float64)
     m = np.asarray(mean, dtype=np.float64)
     s = np.asarray(std, dtype=np.float64)
     if r.shape != m.shape:
-        raise ValueError(f"scan has {r.size} beams but the background model {m.size}")
+        raise ScanMismatch(f"scan has {r.size} beams but the background model {m.size}")
     ok = np.isfinite(r) & (r > p.range_min_m)
     thr = np.maximum(np.where(np.isfinite(s), s, 0.0) * p.k_sigma, p.floor_m)
     with np.errstate(invalid="ignore"):
@@ -78,7 +82,7 @@ def foreground_many(
     r2 = np.asarray(ranges)
     b, n = r2.shape
     if np.size(mean) != n:
-        raise ValueError(f"scan has {n} beams but the background model {np.size(mean)}")
+        raise ScanMismatch(f"scan has {n} beams but the background model {np.size(mean)}")
     mask = threshold_mask(r2, np.broadcast_to(mean, r2.shape), np.broadcast_to(std, r2.shape), p)
     flat = np.flatnonzero(mask)
     scan, beams = np.divmod(flat, n)

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, TypeVar
+
+from ..config import coerce, field_types
 
 T = TypeVar("T")
 
@@ -11,25 +12,18 @@ T = TypeVar("T")
 def from_dict(cls: type[T], d: dict[str, Any] | None) -> T:
     """Build `cls` from a table, keeping defaults for missing keys.
 
-    Unknown keys are ignored so that one site table can hold the parameters of several
-    classes (e.g. [clustering] for legs and people). A value of the wrong type raises
-    ValueError naming the key.
+    Keys that are not fields of `cls` are ignored: one table may feed several classes
+    ([fusion.foreground] is ForegroundParams and BackgroundParams; [fusion] also holds its
+    sub-tables), so unknown keys are refused where a table's classes are known together,
+    when config.py loads the site file. A value of the wrong type (e.g. "false" for a bool:
+    TOML has real booleans) raises ValueError naming the key.
     """
-    d = d or {}
+    fields = field_types(cls)
     kwargs = {}
-    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
-        if f.name not in d:
-            continue
-        default = getattr(cls, f.name, None)
-        value = d[f.name]
-        try:
-            if isinstance(default, bool):
-                value = bool(value)
-            elif isinstance(default, int | float) and not isinstance(value, bool):
-                value = type(default)(value)
-            elif isinstance(default, tuple):
-                value = tuple(value)
-        except (TypeError, ValueError):
-            raise ValueError(f"{cls.__name__}.{f.name}: bad value {value!r}") from None
-        kwargs[f.name] = value
+    for key, value in (d or {}).items():
+        if key in fields:
+            try:
+                kwargs[key] = coerce(value, fields[key])
+            except ValueError as e:
+                raise ValueError(f"{cls.__name__}.{key}: {e}") from None
     return cls(**kwargs)

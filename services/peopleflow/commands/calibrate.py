@@ -24,9 +24,11 @@ import sys
 import time
 from pathlib import Path
 
+from .. import preflight
 from ..algorithms.params import from_dict
 from ..calibration import CalibrationParams, CalibrationResult, SensorRecording, calibrate
 from ..config import SiteError, load_site
+from ..errors import check_writable_file
 from ..io.calibration_file import (
     background_dir,
     file_provenance,
@@ -52,12 +54,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _params(site_params: dict, args: argparse.Namespace) -> CalibrationParams:
-    unknown = sorted(k for k in site_params if k != "file" and k not in CalibrationParams.__dataclass_fields__)
-    if unknown:
-        raise SiteError(f"[calibration]: unknown key {unknown[0]!r} (expected file or one of "
-                        f"{', '.join(CalibrationParams.__dataclass_fields__)})")
+    # unknown keys and types were checked when the site was loaded (config.SCHEMA)
     try:
-        params = from_dict(CalibrationParams, {k: v for k, v in site_params.items() if k != "file"})
+        params = from_dict(CalibrationParams, site_params)
     except (TypeError, ValueError) as e:
         raise SiteError(f"[calibration]: {e}") from None
     if params.motion not in ("auto", "fixed", "moving"):
@@ -166,6 +165,13 @@ def plot(result: CalibrationResult, recordings: list[SensorRecording], path: str
     return out
 
 
+def _relative(path: Path, folder: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(folder))
+    except ValueError:
+        return str(path.resolve())
+
+
 def main(args: argparse.Namespace) -> int:
     site = load_site(args.site)
     try:
@@ -173,6 +179,11 @@ def main(args: argparse.Namespace) -> int:
     except SiteError as e:
         raise SiteError(f"{site.path}: {e}") from None
     out = Path(args.out) if args.out else (site.calibration_file or site.folder / "calibration.json")
+    # Everything that could stop us after minutes of work is checked first.
+    check_writable_file(out)
+    if args.plot:
+        check_writable_file(Path(args.plot), what="--plot")
+    preflight.check_sources(site)
     t0 = time.monotonic()
     recordings, stats = load_recordings(site, use_poses=not args.ignore_poses, max_scans=args.max_scans)
     if len(recordings) < 2:
@@ -197,6 +208,10 @@ def main(args: argparse.Namespace) -> int:
     for line in report_lines(result, elapsed):
         print(line)
     print(f"wrote {out}")
+    if site.calibration_file is None or out.resolve() != site.calibration_file.resolve():
+        print(f"peopleflow calibrate: note: {site.path} reads its calibration from "
+              f"{site.calibration_file or 'nowhere (no [calibration] file)'}, not {out}; "
+              f"set [calibration] file = \"{_relative(out, site.folder)}\" to use it", file=sys.stderr)
     if args.plot:
         print(f"wrote {plot(result, recordings, args.plot)}")
     lost = [sid for sid, f in result.sensors.items() if not f.time_found]

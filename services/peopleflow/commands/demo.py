@@ -13,13 +13,15 @@ import asyncio
 import importlib.util
 import json
 import os
+import sys
 import time
 from pathlib import Path
-from typing import Any
 
-from .. import cli, graph
+from .. import cli, graph, preflight
 from ..bus import ENV_ENDPOINT, free_loopback_endpoint
 from ..config import load_site
+from ..console import Console
+from ..errors import UserError, check_writable_dir
 from ..supervisor import RunOptions, Supervisor
 
 
@@ -34,55 +36,13 @@ def have(module: str) -> bool:
     return importlib.util.find_spec(module) is not None
 
 
-class Console:
-    """The live view: services coming up, progress, and each event as it happens."""
-
-    def __init__(self, site_services: list[str], sim_duration: float, reference: str, reference_rate_hz: float):
-        self.expected = site_services
-        self.reference = reference
-        self.reference_scans = int(sim_duration * reference_rate_hz)
-        self.up: set[str] = set()
-        self.sim_duration = sim_duration
-        self.t0_ns: int | None = None
-        self.last_progress = 0.0
-        self.tracks = 0
-        self.events = 0
-        self.frames = 0
-
-    def __call__(self, key: str, msg: dict[str, Any]) -> None:
-        kind = msg["kind"]
-        if kind == "status":
-            name = msg["service"]
-            if name not in self.up and msg["state"] in ("running", "draining", "done"):
-                self.up.add(name)
-                print(f"  service up: {name:<10} ({len(self.up)}/{len(self.expected)})", flush=True)
-            counters = msg.get("counters", {})
-            if name == "tracking":
-                self.frames = int(counters.get("frames", self.frames))
-                self.tracks = int(counters.get("tracks", self.tracks))
-            now = time.time()
-            if name == self.reference and now - self.last_progress >= 2.0:
-                self.last_progress = now
-                scans = int(counters.get("scans", 0))
-                shown = min(1.0, scans / max(self.reference_scans, 1)) * self.sim_duration
-                print(f"  progress: {shown:5.0f} / {self.sim_duration:.0f} s simulated  frames={self.frames} "
-                      f"tracks now={self.tracks} events={self.events}", flush=True)
-        elif kind == "event":
-            self.events += 1
-            if self.t0_ns is None:
-                self.t0_ns = msg["stamp_ns"]
-            t = (msg["stamp_ns"] - self.t0_ns) / 1e9
-            portal = f" via {msg['portal']}" if msg.get("portal") else ""
-            print(f"  event  t={t:7.2f}s  person {msg['track_id']:>4}  {msg['event']:<5} "
-                  f"heading {msg['angle'] / 3.141592653589793:+.2f} pi{portal}", flush=True)
-
-
 def main(args: argparse.Namespace) -> int:
     from ..sim import presets
     from ..sim.writer import write_scenario
 
-    out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
+    out: Path = check_writable_dir(args.out)
+    if args.duration <= 0:
+        raise UserError(f"--duration {args.duration:g}: expected a positive number of simulated seconds")
     os.environ.setdefault(ENV_ENDPOINT, free_loopback_endpoint())
 
     print(f"peopleflow demo: simulating {args.duration:.0f} s of the crossroads hall (seed {args.seed}) ...", flush=True)
@@ -107,11 +67,13 @@ def main(args: argparse.Namespace) -> int:
     missing = [s for s in graph.STAGES + (graph.RECORDER,) if not have(f"peopleflow.services.{s}")]
     if missing:
         print(f"peopleflow demo: stages not in this build yet: {', '.join(missing)}; running what exists", flush=True)
+    preflight.check_run(site, out)
     speed = args.speed
     print(f"peopleflow demo: running the service graph ({'as fast as possible' if speed <= 0 else f'{speed:g}x real time'}) ...", flush=True)
     truth_cal = json.loads((out / "sim" / "truth" / "calibration.json").read_text())
     ref_rate = float(truth_cal["sensors"][site.reference.id].get("rate_hz", 25.0))
-    console = Console([s.name for s in graph.services(site)], args.duration, site.reference.id, ref_rate)
+    console = Console([s.name for s in graph.services(site)], site.reference.id, sys.stdout,
+                      sim_duration=args.duration, reference_scans=int(args.duration * ref_rate))
     sup = Supervisor(site, RunOptions(out_dir=out, fast=speed <= 0, speed=max(speed, 1.0)), on_event=console)
     t = time.time()
     rc = asyncio.run(sup.run())

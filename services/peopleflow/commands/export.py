@@ -18,6 +18,7 @@ import tomllib
 from pathlib import Path
 
 from ..config import SiteError, parse_site
+from ..errors import check_writable_dir
 from ..io.capture import CaptureError, CaptureReader, CaptureStats, capture_files, read_capture
 from ..io.csv_outputs import TABLES, CsvOutputs
 
@@ -54,6 +55,7 @@ def main(args: argparse.Namespace) -> int:
     if not files:
         print(f"peopleflow export: {src}: no .mcap files in that folder", file=sys.stderr)
         return 2
+    check_writable_dir(args.out)
     try:
         mobile = args.mobile
         if mobile is None:

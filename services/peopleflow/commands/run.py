@@ -1,4 +1,9 @@
-"""`peopleflow run SITE --out DIR [--fast] [--duration S] [--speed X]`: the whole service graph."""
+"""`peopleflow run SITE --out DIR [--fast] [--duration S] [--speed X]`: the whole service graph.
+
+Before any process starts, the whole site is checked (`preflight`): every source
+opens and holds a scan, every sensor but the reference has a pose, the output
+folder can be written. A mistake is one line on stderr and exit status 2.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +13,10 @@ import sys
 import time
 from pathlib import Path
 
+from .. import graph, preflight
 from ..config import load_site
+from ..console import Console
+from ..errors import UserError
 from ..supervisor import RunOptions, Supervisor
 
 
@@ -16,18 +24,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("site", help="site file (TOML)")
     p.add_argument("--out", type=Path, required=True, help="output folder: tracks.csv, events.csv, detections.csv, capture.mcap")
     p.add_argument("--fast", action="store_true", help="replay recorded sources as fast as the pipeline allows, without dropping a scan")
-    p.add_argument("--speed", type=float, default=1.0, help="replay speed factor for recorded sources without --fast")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="replay speed factor for recorded sources (default 1); 0 = as fast as possible, as --fast")
     p.add_argument("--record-only", action="store_true", help="capture only: drivers or replayers and the recorder, no processing")
     p.add_argument("--duration", type=float, help="stop this many seconds after the start (live sources; also caps a replay)")
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.speed < 0:
+        raise UserError(f"--speed {args.speed:g}: expected a positive factor, or 0 for as fast as possible")
+    if args.duration is not None and args.duration <= 0:
+        raise UserError(f"--duration {args.duration:g}: expected a positive number of seconds")
     site = load_site(args.site)
-    sup = Supervisor(site, RunOptions(out_dir=args.out, fast=args.fast, speed=args.speed, duration=args.duration,
-                                         graph="record" if args.record_only else "full"))
+    preflight.check_run(site, args.out, record_only=args.record_only)
+    fast = args.fast or args.speed == 0
+    console = None
+    if sys.stderr.isatty():
+        console = Console([s.name for s in graph.services(site, "record" if args.record_only else "full")],
+                          site.reference.id, sys.stderr)
+    sup = Supervisor(site, RunOptions(out_dir=args.out, fast=fast, speed=args.speed if args.speed > 0 else 1.0,
+                                      duration=args.duration, graph="record" if args.record_only else "full"),
+                     on_event=console)
     t0 = time.time()
     rc = asyncio.run(sup.run())
-    print(f"peopleflow run: {site.name}: {time.time() - t0:.1f} s, outputs in {args.out}", file=sys.stderr)
+    ended = "outputs in" if rc == 0 else f"ended with errors (exit {rc}); what was kept is in"
+    print(f"peopleflow run: {site.name}: {time.time() - t0:.1f} s, {ended} {args.out}", file=sys.stderr)
     for line in sup.summary():
         print(line, file=sys.stderr)
     return rc

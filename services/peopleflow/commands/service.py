@@ -12,10 +12,12 @@ import importlib
 import os
 import signal
 import sys
+import tempfile
 from pathlib import Path
 
 from .. import graph
 from ..config import load_site
+from ..errors import EXIT_USER_ERROR, UserError, print_bug
 from ..services.base import ServiceOptions, run_service
 from ..supervisor import ENV_SUPERVISOR
 
@@ -61,6 +63,27 @@ def stop_with_supervisor() -> None:
 
 def main(args: argparse.Namespace) -> int:
     stop_with_supervisor()
+    try:
+        return _serve(args)
+    except UserError as e:
+        # Expected (a source that cannot be read, an output that cannot be written): one line;
+        # the last status already told the supervisor why.
+        print(f"peopleflow service {args.name}: {e}", file=sys.stderr, flush=True)
+        return EXIT_USER_ERROR
+    except Exception as e:  # noqa: BLE001 - a bug: its traceback once, not at every restart
+        print_bug(f"peopleflow service {args.name}", e, seen_file=_crash_file(args.name))
+        return 1
+
+
+def _crash_file(name: str) -> Path | None:
+    """Where the last traceback of this service in this run is kept (only under `run`)."""
+    supervisor = os.environ.get(ENV_SUPERVISOR)
+    if not supervisor:
+        return None
+    return Path(tempfile.gettempdir()) / f"peopleflow-run-{supervisor}" / f"{name}.traceback.txt"
+
+
+def _serve(args: argparse.Namespace) -> int:
     site = load_site(args.site)
     extra = {"t0_ns": args.t0_ns, "start_at": args.start_at, "time_offset_ms": args.time_offset_ms,
              "resume": args.resume}

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from ..config import SiteError
+from ..errors import check_writable_dir
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -56,6 +57,7 @@ def main(args: argparse.Namespace) -> int:
     else:
         raise SiteError(f"{args.site}: neither a preset ({', '.join(presets.NAMES)}) nor a site file")
 
+    check_writable_dir(args.out)
     start = time.monotonic()
     last = [0.0]
     # A progress line that rewrites itself only makes sense on a terminal.

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from ..config import coerce, field_types
 from .transport import Transport, TransportError
 
 
@@ -80,17 +81,15 @@ class DriverOptions:
         own = params.get(sensor_id)
         if isinstance(own, dict):
             merged.update(own)
-        known = {f for f in cls.__dataclass_fields__ if f != "extra"}
+        known = field_types(cls)
         kwargs: dict[str, Any] = {}
-        defaults = cls()
         for k, v in merged.items():
             if k in known:
-                want = type(getattr(defaults, k))
-                # TOML has real booleans and numbers; refuse anything that would need guessing.
-                ok = isinstance(v, bool) if want is bool else (isinstance(v, int | float) and not isinstance(v, bool))
-                if not ok or (want is int and isinstance(v, float) and not v.is_integer()):
-                    raise ValueError(f"[driver] {k} = {v!r}: expected {want.__name__}")
-                kwargs[k] = want(v)
+                # the site file's rules: TOML has real booleans and numbers, nothing is guessed
+                try:
+                    kwargs[k] = coerce(v, known[k])
+                except ValueError as e:
+                    raise ValueError(f"[driver] {k}: {e}") from None
         return cls(**kwargs, extra={k: v for k, v in merged.items() if k not in known})
 
 

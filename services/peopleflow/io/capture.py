@@ -35,6 +35,7 @@ from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Header, Metadata, Schema
 
 from .. import messages
+from ..errors import UserError
 from .mcap_writer import BASE_NAME, MESSAGE_ENCODING, capture_set
 from .records import Odom, Scan
 
@@ -51,7 +52,7 @@ _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 
 
-class CaptureError(ValueError):
+class CaptureError(UserError, ValueError):
     """Not an MCAP file at all (bad magic, unreadable)."""
 
 

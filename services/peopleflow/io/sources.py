@@ -18,6 +18,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from ..config import SENSOR_MODELS, Sensor
+from ..errors import UserError
 from . import carmen, hokuyo_text, rosbag, sick_csv
 from .records import Odom, ReadStats, Scan, Transform
 from .textlog import Report, open_text
@@ -27,7 +28,7 @@ _CARMEN_WORDS = ("FLASER", "ROBOTLASER1", "PARAM", "ODOM", "RLASER", "LASER", "T
                  "RAWLASER1", "ROBOTLASER2", "VERTEX_SE2", "EDGE_SE2")
 
 
-class SourceError(ValueError):
+class SourceError(UserError, ValueError):
     """A log that cannot be read as asked; str() is one line naming the file."""
 
 

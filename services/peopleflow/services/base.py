@@ -23,6 +23,7 @@ from typing import Any
 from .. import graph, messages
 from ..bus import Bus, Publisher
 from ..config import Site
+from ..errors import UserError
 
 STATUS_PERIOD_S = 1.0
 ACK_PERIOD_S = 0.02  # well inside the window: 512 messages are >= 0.34 s even at 1,500 frames/s
@@ -242,6 +243,9 @@ async def _serve(site: Site, name: str, main: ServiceMain, options: ServiceOptio
         except asyncio.CancelledError:
             ctx.set_state("stopped")
             rc = 0
+        except UserError as e:
+            ctx.set_state("error", str(e))  # the supervisor's reason: the user's one line
+            raise
         except Exception as e:
             ctx.set_state("error", f"{type(e).__name__}: {e}")
             raise
@@ -301,7 +305,8 @@ class OneInputStage:
     Subscribes at once (create it before `ctx.announce()`, so nothing sent after the
     announcement is missed). `run(handle, decode)` decodes each message and gives it to `handle`,
     which publishes what it makes; then the message is acknowledged. A message that does
-    not decode or whose fields are wrong is counted as bad and reported, never fatal.
+    not decode or whose fields are wrong is counted as bad and reported, never fatal; an
+    exception of `handle` ends the service.
     `run` returns True once `upstream`'s end marker for `input_stream` has come and
     everything before it is handled (the caller then flushes, publishes its own end and
     drains), False when the service was asked to stop.
@@ -334,11 +339,13 @@ class OneInputStage:
                 for key, payload in batch:
                     try:
                         msg = decode(payload)
-                        await handle(msg)
-                    except (messages.MessageError, KeyError, TypeError, ValueError) as e:
+                    except messages.MessageError as e:
                         ctx.count("bad")
                         ctx.report(f"{ctx.name}: bad message on {key}: {e}")
                         continue
+                    # The handler's own exception is a bug, not bad input: it ends the service
+                    # (the supervisor restarts it) rather than leave its state half applied.
+                    await handle(msg)
                     last_in = msg.seq
                     ctx.consumed(self.input_stream, last_in)
                     if end_at is not None and last_in >= end_at:

@@ -33,6 +33,7 @@ import numpy as np
 
 from .. import graph, messages
 from ..algorithms.detectors import Detection, make_detector
+from ..algorithms.foreground import ScanMismatch
 from ..algorithms.fusion import FusedFrame, Fuser, SensorPoints, inverse_pose
 from ..algorithms.people import warm_up
 from ..algorithms.pipeline import Params, SensorCal, SensorStage, people_of_frames
@@ -116,12 +117,14 @@ def process_scans(stage: SensorStage, msgs: list[dict], ctx: ServiceContext) -> 
             done = stage.process_many([int(m["stamp_ns"]) for m, _ in run], np.stack([r for _, r in run]),
                                       float(first["angle_min"]), float(first["angle_increment"]), [int(m["seq"]) for m, _ in run])
             out.extend((sp, det, m) for (sp, det), (m, _) in zip(done, run, strict=True))
-        except (KeyError, TypeError, ValueError):
+        except ScanMismatch:
+            # Only a scan that does not fit the sensor is bad input; any other exception
+            # is a bug and ends the service (the supervisor restarts it) with nothing half done.
             for m, r in run:  # find the bad one(s): scan by scan
                 try:
                     sp, det = stage.process(int(m["stamp_ns"]), r, float(m["angle_min"]), float(m["angle_increment"]), int(m["seq"]))
                     out.append((sp, det, m))
-                except (KeyError, TypeError, ValueError) as e:
+                except ScanMismatch as e:
                     bad(m, e)
         run.clear()
 

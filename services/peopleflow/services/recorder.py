@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import graph, messages
+from ..errors import UserError
 from ..io.csv_outputs import ROW_DECODERS, CsvOutputs
 from ..io.foxglove import FoxgloveMirror
 from ..io.mcap_writer import CaptureWriter, ChannelSpec, bus_channel
@@ -83,28 +84,15 @@ class Recorder:
         self.ctx = ctx
         site = ctx.site
         self.mode = getattr(ctx.options, "graph", "full")
-        raw = site.params("recorder")
-
-        def opt(key: str, kind: type, default: Any) -> Any:
-            # Raw [recorder] keys beyond RecorderConfig: a bad value is reported and the default used.
-            value = raw.get(key, default)
-            try:
-                if kind is bool and not isinstance(value, bool):
-                    raise ValueError(f"expected true or false, got {value!r}")
-                return kind(value)
-            except (TypeError, ValueError) as e:
-                ctx.report(f"recorder: {site.path or site.name}: [recorder] {key}: {e}; using {default!r}")
-                return default
-
         cfg = site.recorder
         fast = bool(ctx.options.fast)
         resume = bool(ctx.options.extra.get("resume", False))
         self.prefix = ctx.keys.root + "/"
         self._keys: dict[str, _Key] = {}
         self.mirror: FoxgloveMirror | None = None
-        if opt("foxglove", bool, True):
+        if cfg.foxglove:
             poses = {s.id: (s.pose.x, s.pose.y, s.pose.yaw) for s in site.sensors if s.pose is not None}
-            self.mirror = FoxgloveMirror(None, poses, scan_hz=opt("foxglove_scan_hz", float, 5.0))
+            self.mirror = FoxgloveMirror(None, poses, scan_hz=cfg.foxglove_scan_hz)
         attachments = []
         if site.path is not None and Path(site.path).is_file():
             attachments.append(("site.toml", "application/toml", Path(site.path).read_bytes()))
@@ -116,10 +104,10 @@ class Recorder:
             rotate_mb=cfg.rotate_mb,
             rotate_s=cfg.rotate_s,
             retention_files=cfg.retention_files,
-            chunk_size=max(4096, int(opt("chunk_mb", float, 1.0) * (1 << 20))),
-            compression_level=max(-7, min(22, opt("zstd_level", int, 1 if fast else 3))),
+            chunk_size=max(4096, int(cfg.chunk_mb * (1 << 20))),
+            compression_level=max(-7, min(22, (1 if fast else 3) if cfg.zstd_level is None else cfg.zstd_level)),
             resume=resume,
-            fsync=opt("fsync", bool, False),
+            fsync=cfg.fsync,
             metadata={"site": site.name, "graph": self.mode, "fast": str(fast).lower()},
             attachments=attachments,
             on_new_file=self.mirror.on_new_file if self.mirror else None,
@@ -261,7 +249,10 @@ class Recorder:
 
 async def main(ctx: ServiceContext) -> int:
     out_dir = Path(ctx.options.out_dir) if ctx.options.out_dir else Path.cwd()
-    rec = Recorder(ctx, out_dir)
+    try:
+        rec = Recorder(ctx, out_dir)
+    except OSError as e:
+        raise UserError(f"cannot write to {out_dir}: {e.strerror or e}") from None
     sub = ctx.bus.subscribe(ctx.keys.everything)
     ctx.announce()
 
@@ -295,8 +286,13 @@ async def main(ctx: ServiceContext) -> int:
             if rest:
                 rec.handle(rest)
         ctx.flush_acks()
-        rec.close()
-    if failed is not None:  # e.g. the disk is full: fail loudly (the supervisor restarts with back-off)
+        try:
+            rec.close()
+        except OSError as e:
+            failed = failed or e
+    if isinstance(failed, OSError):  # e.g. the disk is full: nothing more can be kept; the run ends
+        raise UserError(f"cannot write to {out_dir}: {failed.strerror or failed}") from None
+    if failed is not None:
         raise failed
     ctx.report(
         f"recorder: {rec.messages} messages ({rec.bad} bad) in {rec.writer.stats.files} file(s) in {out_dir}; "

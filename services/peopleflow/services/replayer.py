@@ -100,7 +100,7 @@ async def main(ctx: ServiceContext, sensor: Sensor) -> int:
         n += 1
         if n % YIELD_EVERY == 0:
             ctx.counters.update(scans=seq["scan"], odom=seq["odom"], bad_lines=stats.bad, empty_lines=stats.empty,
-                                duplicates=stats.duplicates, backwards=stats.backwards)
+                                duplicates=stats.duplicates, backwards=stats.backwards, last_stamp_ns=rec.stamp_ns)
             await asyncio.sleep(0)
     ctx.counters.update(scans=seq["scan"], odom=seq["odom"], bad_lines=stats.bad, empty_lines=stats.empty,
                         duplicates=stats.duplicates, backwards=stats.backwards)
