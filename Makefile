@@ -11,7 +11,7 @@ STAMP := $(VENV)/.installed
 # (as on our CI machines) every service process would compile it again at each start.
 install: $(STAMP)
 	$(VENV)/bin/python -m compileall -q services/peopleflow
-	$(VENV)/bin/python -c 'from peopleflow.algorithms import fusion, tracker; tracker.warm_up(); fusion.warm_up()'
+	$(VENV)/bin/python -c 'from peopleflow import jit; jit.warm_up()'
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)

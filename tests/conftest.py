@@ -6,6 +6,11 @@ from pathlib import Path
 
 import pytest
 
+from peopleflow import jit
+
+# before any test module imports a kernel: numba reads its cache folder at its own import
+jit.configure_cache()
+
 REPO = Path(__file__).resolve().parents[1]
 # The real recordings live beside the repository (<x>/main and <x>/shared), never inside it.
 SHARED_DATA = REPO.parent / "shared" / "data"

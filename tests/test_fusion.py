@@ -110,8 +110,8 @@ def test_a_batch_of_scans_with_a_bad_one_keeps_the_others():
     wrong beam count or a missing field is reported (with its seq) and the rest go on."""
     from peopleflow import messages
     from peopleflow.algorithms.detectors import BackgroundDetector
-    from peopleflow.algorithms.pipeline import SensorCal, SensorStage
-    from peopleflow.services.fusion import process_scans
+    from peopleflow.algorithms.pipeline import Params, SensorCal, SensorStage
+    from peopleflow.stages import FusionStage
 
     n = 181
     model = type("M", (), {"mean": np.full(n, 5.0, np.float32), "std": np.full(n, 0.02, np.float32)})()
@@ -126,8 +126,8 @@ def test_a_batch_of_scans_with_a_bad_one_keeps_the_others():
     msgs = [scan(0), scan(1), scan(2, beams=100), scan(3), scan(4)]
     del msgs[4]["angle_min"]
     reports: list[str] = []
-    ctx = type("Ctx", (), {"count": lambda self, k: None, "report": lambda self, line: reports.append(line)})()
-    out = process_scans(stage, msgs, ctx)
+    fusion = FusionStage("a", Params(), {"a": stage}, live=False, report=reports.append)
+    out = fusion._detect(stage, msgs)
     assert [m["seq"] for _, _, m in out] == [0, 1, 3]
     assert len(reports) == 2 and "scan 2" in reports[0] and "100 beams" in reports[0] and "scan 4" in reports[1]
     for sp_, det, _ in out:

@@ -24,7 +24,7 @@ sys.path.insert(0, str(TOOLS))
 
 from eval_bag import summary, track_bag  # noqa: E402
 from eval_sim import chain_for, empty_scans, evaluate, simulate_with_visibility  # noqa: E402
-from peopleflow.algorithms.pipeline import run_scans  # noqa: E402
+from peopleflow.chain import run_scans  # noqa: E402
 from peopleflow.sim import presets  # noqa: E402
 
 # The targets: MOTA >= 0.9 at 0.5 m, enter/exit F1 >= 0.9, walk/stop accuracy >= 0.95.

@@ -141,3 +141,70 @@ def test_offset_tracker_follows_a_drifting_clock():
     print("accepted offsets (ms):", [round(a[1], 1) for a in accepted], "expected last", round(expected, 1))
     assert abs(accepted[-1][1] - expected) < 10.0, (accepted, expected)
     assert tr.drift_ppm is not None and tr.drift_ppm < 0
+
+
+def test_the_offset_tracker_is_a_pure_algorithm():
+    """No bus, no clock, no files: it lives with the algorithms (the service re-exports it)."""
+    from peopleflow.algorithms import offset_tracking
+
+    assert timesync.OffsetTracker is offset_tracking.OffsetTracker
+    assert issubclass(timesync.TimesyncParams, offset_tracking.RefineParams)
+
+
+async def test_live_refinement_works_on_a_snapshot_one_at_a_time_and_survives_a_failure(monkeypatch):
+    """Scans keep coming while a refinement runs in its thread (here: slowed to 50 ms); only one
+    runs at a time; the first one fails, is reported once and counted, and later ones go on."""
+    import threading
+    import time
+    from collections import Counter
+
+    from peopleflow.algorithms import temporal
+
+    sc = presets.get("corridor", drift_ppm={"hokuyo": 400.0}, crowd=2.0)
+    res = simulate(sc, 50.0, seed=7)
+    cal = {s.id: {"x": s.x, "y": s.y, "yaw": s.yaw, "time_offset_ms": s.time_offset_ms} for s in res.sensors}
+    p = timesync.TimesyncParams(window_s=15.0, every_s=4.0, learn_scans=100, gain=1.0)
+    tr = timesync.OffsetTracker("hokuyo", "sick", cal, {}, p)
+    real = temporal.foreground_offset
+    lock = threading.Lock()
+    state = {"calls": 0, "running": 0, "most": 0, "added_meanwhile": 0}
+
+    def slow(*args, **kwargs):
+        with lock:
+            state["calls"] += 1
+            state["running"] += 1
+            state["most"] = max(state["most"], state["running"])
+            first = state["calls"] == 1
+        try:
+            time.sleep(0.05)
+            if first:
+                raise RuntimeError("deque mutated during iteration")
+            return real(*args, **kwargs)
+        finally:
+            with lock:
+                state["running"] -= 1
+
+    monkeypatch.setattr(temporal, "foreground_offset", slow)
+    reports: list[str] = []
+    counts: Counter[str] = Counter()
+    accepted: list[float] = []
+    live = timesync.LiveRefinement({"hokuyo": tr}, reports.append, lambda name: counts.update([name]),
+                                   lambda tid, t, ms: accepted.append(ms))
+    frames = sorted(((s.stamp_ns + (cal[sid]["time_offset_ms"] if sid == "hokuyo" else 0) * 1e6, sid, s)
+                     for sid, lst in res.scans.items() for s in lst), key=lambda f: f[0])
+    meanwhile = 0
+    for _, sid, s in frames:
+        live.add(sid, s.stamp_ns, s.angle_min, s.angle_increment, s.ranges)
+        meanwhile = meanwhile + 1 if live.busy else 0
+        state["added_meanwhile"] += state["running"]
+        live.poll()
+        await asyncio.sleep(0)
+        while live.busy and meanwhile >= 20:  # a bus delivers at the sensors' pace, not all at once
+            await asyncio.sleep(0.005)
+    while live.busy:
+        await asyncio.sleep(0.01)
+    await live.close()
+    assert state["calls"] >= 3 and state["most"] == 1, state
+    assert state["added_meanwhile"] > 0, "scans came while a refinement ran"
+    assert counts["refine_errors"] == 1 and len(reports) == 1 and "RuntimeError" in reports[0], reports
+    assert len(accepted) >= 2, "refinement goes on after a failure"

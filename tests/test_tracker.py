@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from peopleflow.algorithms.people import Person
-from peopleflow.algorithms.tracker import Tracker, TrackerParams
+from peopleflow.algorithms.tracker import BIG, Pair, Tracker, TrackerParams, assign
 
 DT_NS = 40_000_000  # 25 Hz
 T0 = 1_375_192_800_000_000_000
@@ -53,10 +53,14 @@ def test_occlusion_then_reappearance_keeps_the_id():
     before = {tr.id for tr in res[45][0]}
     after = {tr.id for tr in res[-1][0]}
     assert len(before) == 1 and before == after
-    # while hidden it coasts (reported for a short while, predicted forward), never ended
-    assert all(not ended for _, ended in res)
-    coasting = [tr for tr in res[52][0]]
-    assert all(tr.coasting for tr in coasting)
+    # while hidden it coasts: reported for report_unseen_s (0.1 s), predicted on along its
+    # way, then kept unreported for the gap closing; never ended
+    assert [k for k, (_, ended) in enumerate(res) if ended] == []
+    (last_seen,) = res[49][0]
+    for k in (50, 51):  # 40 and 80 ms unseen
+        (tr,) = res[k][0]
+        assert tr.coasting and tr.id == last_seen.id and tr.x > last_seen.x
+    assert [len(out) for out, _ in res[52:80]] == [0] * 28
 
 
 def test_gone_in_plain_view_is_not_reported_and_ends():
@@ -97,7 +101,7 @@ def test_confirmation_and_noise():
     # a one-frame blip never becomes a track; a person is confirmed after a few frames
     frames = [[person(5.0, 5.0)]] + [[] for _ in range(10)] + [[person(0.0, 0.0)] for _ in range(10)]
     res = run(Tracker(), frames)
-    assert all(len(r[0]) == 0 for r in res[:11])
+    assert [len(out) for out, _ in res[:11]] == [0] * 11
     assert len(res[-1][0]) == 1
 
 
@@ -110,19 +114,56 @@ def test_heading_follows_motion_and_legs():
 
 
 def test_assignment_is_optimal_when_gated_pairs_compete():
-    """Stage 1 takes gated pairs at once only when none share a track or a detection; when
-    they do, the Hungarian assignment decides: here the nearest pair for B (0.45 m) would
-    leave A without its only detection, the optimum matches both."""
+    """Stage 1 of a step: when gated pairs share a track or a detection, the Hungarian
+    assignment decides. Here B's nearest detection (0.45 m, and regrouped with B as its
+    prior) is A's only one: a nearest-first match would give it to B and leave A coasting;
+    the optimum matches both."""
     tr = Tracker(TrackerParams(gate_m=0.7))
-    run(tr, [[person(0.0, 0.0), person(1.0, 0.0)] for _ in range(6)])  # two still people
-    a, b = np.argsort(tr.positions()[:, 0]).tolist()  # the tracks' rows, A then B
-    dets = [Person(0.55, 0.0, 1.0, []), Person(1.6, 0.0, 1.0, [])]
-    assert sorted(tr._assign([a, b], dets, [0.7, 0.7])) == sorted([(a, 0), (b, 1)])
-    # apart, each track has its own detection: the same pairs without the solver
-    far = [Person(0.1, 0.0, 1.0, []), Person(1.1, 0.0, 1.0, [])]
-    assert sorted(tr._assign([a, b], far, [0.7, 0.7])) == sorted([(a, 0), (b, 1)])
-    # a detection outside every gate is nobody's
-    assert tr._assign([a, b], [Person(5.0, 5.0, 1.0, [])], [0.7, 0.7]) == []
+    res = run(tr, [[person(0.0, 0.0), person(1.0, 0.0)] for _ in range(6)])  # two still people
+    a, b = sorted(res[-1][0], key=lambda t: t.x)
+    assert len(res[-1][0]) == 2 and a.x < 0.1 and b.x > 0.9
+    out, ended = tr.step(T0 + 6 * DT_NS, [Person(0.55, 0.0, 1.0, []), Person(1.6, 0.0, 1.0, [])])
+    now = {t.id: t for t in out}
+    assert sorted(now) == sorted([a.id, b.id]) and not ended
+    assert not now[a.id].coasting and not now[b.id].coasting
+    assert a.x < now[a.id].x < 0.55 and b.x < now[b.id].x < 1.6  # each pulled towards its own
+    # a detection outside every gate is nobody's: both coast where they were
+    out, _ = tr.step(T0 + 7 * DT_NS, [Person(5.0, 5.0, 1.0, [])])
+    assert sorted((t.id, t.coasting) for t in out) == sorted([(a.id, True), (b.id, True)])
+
+
+def _pairs(*ijc: tuple[int, int, float]) -> np.ndarray:
+    """Gated pairs as _gated_pairs gives them to assign: (cost-matrix row, column, cost)
+    each, the track's row and the detection given apart from those (here 10 + i and 20 + j)."""
+    out = np.zeros((len(ijc), len(Pair)))
+    for q, (i, j, c) in enumerate(ijc):
+        out[q, Pair.ROW], out[q, Pair.DET], out[q, Pair.COST], out[q, Pair.I], out[q, Pair.J] = 10 + i, 20 + j, c, i, j
+    return out
+
+
+def test_the_solver_runs_only_for_competing_pairs_and_keeps_what_is_gated():
+    """assign, what step calls for both stages: gated pairs that share neither a track nor a
+    detection are the optimum as they are (no solver); competing ones go to the solver, and of
+    its choices only those inside the gates come back, with their track rows and detections."""
+    from scipy.optimize import linear_sum_assignment
+
+    costs: list[np.ndarray] = []
+
+    def lsa(cost: np.ndarray):
+        costs.append(cost.copy())
+        return linear_sum_assignment(cost)
+
+    apart = _pairs((0, 0, 0.1), (1, 1, 0.1))
+    assert np.array_equal(assign(apart, False, (2, 2), lsa), apart) and costs == []
+    # A (row 0) has only detection 0, which B (row 1) has nearer: the optimum is A-0, B-1
+    compete = _pairs((0, 0, 0.55), (1, 0, 0.225), (1, 1, 0.6))
+    got = assign(compete, True, (2, 2), lsa)
+    assert sorted(map(tuple, got[:, [Pair.ROW, Pair.DET]].tolist())) == [(10.0, 20.0), (11.0, 21.0)]
+    assert len(costs) == 1 and costs[0][0, 1] == BIG
+    # two tracks, one gated detection: the solver must pair the other track with something
+    # outside its gate, and that pair is dropped
+    got = assign(_pairs((0, 0, 0.3), (1, 0, 0.2)), True, (2, 2), lsa)
+    assert got[:, [Pair.ROW, Pair.DET]].tolist() == [[11.0, 20.0]]
 
 
 def test_a_crowd_beyond_the_first_allocation_keeps_its_ids():

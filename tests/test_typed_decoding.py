@@ -9,8 +9,7 @@ import pytest
 from message_examples import examples
 from peopleflow import messages
 from peopleflow.algorithms.tracker import detections_array
-from peopleflow.services.events import decode_tracks
-from peopleflow.services.tracking import decode_detections
+from peopleflow.stages import decode_detections, decode_tracks
 
 T0 = 1_375_192_800_000_000_000
 

@@ -345,3 +345,15 @@ def test_piped_run_is_quiet_and_terminal_run_shows_progress(posed_hall, tmp_path
     assert "service up: fusion" in text
     assert "progress:" in text and "people now=" in text
     assert "  event " in text, "events are shown as they happen"
+
+
+def test_two_runs_in_a_row_on_one_endpoint(posed_hall, tmp_path):
+    """A run straight after another on the same endpoint (cron, a restart after a crash): the
+    first run's connections in TIME_WAIT do not count as a user of the port."""
+    env = isolated_env(f"tcp/127.0.0.1:{free_port()}")
+    for k in range(2):
+        r = subprocess.run([PEOPLEFLOW, "run", str(posed_hall), "--out", str(tmp_path / f"out{k}"), "--fast"],
+                           env=env, capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+        assert r.returncode == 0, f"run {k + 1}: {r.stderr[-2000:]}"
+    a, b = ((tmp_path / f"out{k}" / "tracks.csv").read_bytes() for k in range(2))
+    assert a == b

@@ -69,22 +69,25 @@ def test_schemas_come_from_the_package():
 
 
 def test_numba_cache_falls_back_to_the_user_cache(tmp_path, monkeypatch):
-    from peopleflow import algorithms
-    local = Path(algorithms._numba_cache_dir())
+    from peopleflow import jit
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    local = Path(jit.cache_dir())
     assert local.parent == PACKAGE / "algorithms" / "__pycache__"  # the checkout is writable
-    monkeypatch.setattr(algorithms, "_writable", lambda folder: False)  # as a root-owned site-packages
+    monkeypatch.setattr(jit, "_writable", lambda folder: False)  # as a root-owned site-packages
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-    assert Path(algorithms._numba_cache_dir()) == tmp_path / "xdg" / "peopleflow" / local.name
+    assert Path(jit.cache_dir()) == tmp_path / "xdg" / "peopleflow" / local.name
     monkeypatch.delenv("XDG_CACHE_HOME")
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
-    assert Path(algorithms._numba_cache_dir()) == tmp_path / "home" / ".cache" / "peopleflow" / local.name
+    assert Path(jit.cache_dir()) == tmp_path / "home" / ".cache" / "peopleflow" / local.name
 
 
 _PROBE = """
 import json, os
 from importlib.resources import files
-import peopleflow, peopleflow.algorithms
-from peopleflow import messages
+import peopleflow
+from peopleflow import jit, messages
+jit.configure_cache()
+import peopleflow.algorithms
 print(json.dumps({"package": peopleflow.__file__, "schemas": str(files("peopleflow.schemas")),
                   "scan": str(files("peopleflow.schemas") / "scan.json"),
                   "kinds": list(messages.kinds()), "numba": os.environ["NUMBA_CACHE_DIR"]}))

@@ -5,7 +5,9 @@
 Builds fused frames like a busy hall (N people, two legs each, 4-25 points per leg),
 clusters them with the leg bandwidth, and prints the median time of each, the speed-up,
 and the agreement (adjusted Rand index, cluster counts), against the 40 ms frame
-period of a 25 Hz SICK (the simulated hall's frames hold ~50 points, 3 people ~100).
+period of a 25 Hz SICK (the simulated hall's frames hold ~50 points, 3 people ~100): a
+busy frame (60 people, ~1,700 points) should take a few ms, well inside it. This is where
+that speed is checked, not in the tests (whose wall clock measures the machine's load).
 The kernel is loaded (or compiled) before anything is timed.
 
 Then the --fast case, on the fused frames of --hall-seconds of the simulated hall (two
@@ -21,8 +23,13 @@ import time
 
 import numpy as np
 
-from peopleflow.algorithms.meanshift import mean_shift, mean_shift_groups, warm_up
-from peopleflow.algorithms.people import ClusterParams
+from peopleflow import jit
+
+jit.configure_cache()  # before the kernels' modules import numba
+from peopleflow.algorithms.meanshift import mean_shift, mean_shift_groups, warm_up  # noqa: E402
+from peopleflow.algorithms.people import ClusterParams  # noqa: E402
+
+FRAME_S = 0.040  # a 25 Hz SICK's frame period
 
 
 def busy_frame(people: int, seed: int = 0) -> np.ndarray:
@@ -45,8 +52,8 @@ def hall_frames(seconds: float, seed: int = 3) -> list[np.ndarray]:
     for _, sid, i in order:
         sc = res.scans[sid][i]
         sp, _ = chain.stages[sid].process(sc.stamp_ns, sc.ranges, sc.angle_min, sc.angle_increment, i)
-        chain.fuser.add(sp)
-        out.extend(fr.points for fr in chain.fuser.poll())
+        chain.fusion.fuser.add(sp)
+        out.extend(fr.points for fr in chain.fusion.fuser.poll())
     return out
 
 
@@ -61,7 +68,7 @@ def timed(fn, repeat: int) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--people", type=int, nargs="+", default=[3, 8, 20, 40, 80])
+    ap.add_argument("--people", type=int, nargs="+", default=[3, 8, 20, 40, 60, 80])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--frames", type=int, default=64, help="frames in one batch (fusion's CLUSTER_BATCH)")
     ap.add_argument("--hall-seconds", type=float, default=120.0, help="simulated hall for the batch comparison")
@@ -74,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     warm_up()
     print(f"kernel loaded (compiled the first time on a machine) in {time.perf_counter() - t:.2f} s")
     print(f"bandwidth {h} m; frame period 40 ms (SICK at 25 Hz)")
-    print(f"{'people':>6} {'points':>6} {'ours ms':>8} {'sklearn ms':>10} {'speed-up':>8} {'ARI':>6} {'clusters':>12}")
+    print(f"{'people':>6} {'points':>6} {'ours ms':>8} {'of frame':>8} {'sklearn ms':>10} {'speed-up':>8} {'ARI':>6} "
+          f"{'clusters':>12}")
     for n in args.people:
         pts = busy_frame(n)
         ours = timed(lambda pts=pts: mean_shift(pts, h), args.repeat)
@@ -82,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
         labels, centres = mean_shift(pts, h)
         ref = MeanShift(bandwidth=h).fit(pts)
         ari = adjusted_rand_score(ref.labels_, labels)
-        print(f"{n:>6} {len(pts):>6} {ours * 1e3:8.2f} {sk * 1e3:10.1f} {sk / ours:7.0f}x {ari:6.3f} "
+        print(f"{n:>6} {len(pts):>6} {ours * 1e3:8.2f} {ours / FRAME_S:8.1%} {sk * 1e3:10.1f} {sk / ours:7.0f}x "
+              f"{ari:6.3f} "
               f"{len(centres):>5}/{len(ref.cluster_centers_):<6}")
     frames = [f for f in hall_frames(args.hall_seconds) if len(f)]
     batches = [frames[i:i + args.frames] for i in range(0, len(frames), args.frames)]

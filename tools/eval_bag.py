@@ -4,7 +4,7 @@
         --png /tmp/bag_tracks.png
 
 One fixed laser: the background is fitted on the whole recording (what `peopleflow
-calibrate` saves), then the in-process chain (peopleflow.algorithms.pipeline) runs in
+calibrate` saves), then the in-process chain (peopleflow.chain, the stages `run` runs) runs in
 time order. Prints the track count, track lengths (duration, path length) and the ID
 churn (short-lived tracks, tracks per minute); with --png draws the scan points (grey,
 every few scans) and each confirmed track in its own colour with its id.
@@ -19,11 +19,16 @@ from pathlib import Path
 
 import numpy as np
 
-from peopleflow.algorithms.background import fit
-from peopleflow.algorithms.detectors import make_detector
-from peopleflow.algorithms.pipeline import Chain, Params, SensorCal, SensorStage, run_scans
-from peopleflow.io.records import Scan
-from peopleflow.io.sources import read_log
+from peopleflow import jit
+
+jit.configure_cache()  # before the kernels' modules import numba
+
+from peopleflow.algorithms.background import fit  # noqa: E402
+from peopleflow.algorithms.detectors import make_detector  # noqa: E402
+from peopleflow.algorithms.pipeline import Params, SensorCal, SensorStage  # noqa: E402
+from peopleflow.chain import Chain, run_scans  # noqa: E402
+from peopleflow.io.records import Scan  # noqa: E402
+from peopleflow.io.sources import read_log  # noqa: E402
 
 
 def track_bag(path: str | Path, topic: str | None = None, params: Params | None = None) -> tuple[Chain, list[Scan]]:

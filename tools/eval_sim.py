@@ -1,8 +1,8 @@
 """Score the detection-and-tracking chain on simulated halls with ground truth.
 
 Simulates several seeds of a preset (default: the crossroads hall, two sensors), runs
-the algorithms in one process (no bus: peopleflow.algorithms.pipeline, fed in
-reference-time order as a --fast replay is) with the true calibration and background
+the stages of `run` in one process (no bus: peopleflow.chain, fed in
+reference-time order, byte for byte what `run --fast` writes) with the true calibration and background
 models fitted on each sensor's own scans (what `peopleflow calibrate` saves), and prints
 per seed: MOTA / MOTP / ID switches at 0.5 m, enter/exit F1, walk/stop accuracy,
 detection AP and the clustering time per frame.
@@ -20,12 +20,17 @@ from pathlib import Path
 
 import numpy as np
 
-from peopleflow import evaluation as ev
-from peopleflow.algorithms.background import fit
-from peopleflow.algorithms.detectors import make_detector
-from peopleflow.algorithms.pipeline import Chain, Params, SensorCal, SensorStage, run_scans
-from peopleflow.sim import presets
-from peopleflow.sim.simulate import SimResult, iter_simulation, sensor_infos, truth_rows
+from peopleflow import jit
+
+jit.configure_cache()  # before the kernels' modules import numba
+
+from peopleflow import evaluation as ev  # noqa: E402
+from peopleflow.algorithms.background import fit  # noqa: E402
+from peopleflow.algorithms.detectors import make_detector  # noqa: E402
+from peopleflow.algorithms.pipeline import Params, SensorCal, SensorStage  # noqa: E402
+from peopleflow.chain import Chain, run_scans  # noqa: E402
+from peopleflow.sim import presets  # noqa: E402
+from peopleflow.sim.simulate import SimResult, iter_simulation, sensor_infos, truth_rows  # noqa: E402
 
 OBSERVABLE_S = 0.5  # a truth person counts while some sensor saw them within this time ...
 MIN_BEAMS = 3  # ... with at least this many returns in one scan (the contract drops 1-2 point blobs)
@@ -139,9 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         m["ms_per_frame"] = 1e3 * dt / max(chain.frames, 1)
         rows.append(m)
         if args.out:
-            from peopleflow.algorithms.pipeline import write_csvs
-
-            write_csvs(chain, args.out / f"seed{seed}")
+            chain.write_csvs(args.out / f"seed{seed}")
         print(f"{seed:>4} {m['mota_obs']:7.3f} {m['mota']:6.3f} {m['motp']:5.3f} {m['idsw']:4d} {m['fp']:5d} {m['miss']:5d} {m['gt']:6d} "
               f"{m['truth_ids']:>3}/{m['hyp_ids']:<4} {m['enter_exit_f1']:9.3f} {m['walk_stop_f1']:6.3f} "
               f"{m['state_acc']:6.3f} {m['ap']:5.3f} {m['ms_per_frame']:8.2f}", flush=True)

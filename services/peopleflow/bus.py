@@ -411,6 +411,10 @@ class Bus:
         """Samples of reliable publishers this process lost for good (see Subscription.missed)."""
         return sum(s.missed for s in self._subs)
 
+    def dropped(self) -> int:
+        """Samples the bounded (live) subscriptions of this process dropped, oldest first."""
+        return sum(s.dropped for s in self._subs)
+
     def announce(self) -> None:
         """Declare this service alive. Call after its subscribers are declared."""
         assert self.session is not None

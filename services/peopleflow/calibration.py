@@ -243,43 +243,94 @@ def _fg_pairs(fa: temporal.Foreground, fb: temporal.Foreground, offset_s: float,
 
 def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.BackgroundModel,
                      m_oth: bg.BackgroundModel, rel_guess: Pose | None, params: CalibrationParams) -> tuple[Pose, SensorFit]:
+    """Steps 2-5 of the module's docstring for one sensor: its pose relative to the
+    reference sensor and the fit (clock offset, drift, figures of merit, warnings)."""
     pa = m_ref.points()
     pb = m_oth.points()
-    res = icp.align(pa, pb, init=rel_guess, ref_view=_views(m_ref), mov_view=_views(m_oth),
-                    seed=params.seed, tune=params.tune)
+    res = _align_backgrounds(pa, pb, m_ref, m_oth, rel_guess, params)
     warnings = list(res.warnings)
-    pose = res.pose
     fa = foreground_points(ref, m_ref, (0.0, 0.0, 0.0), params)
     # time-aligned foreground in ICP: the two sensors see opposite sides of each leg, which
     # biases the pose by a few millimetres to centimetres, so only when the backgrounds
-    # alone cannot do (they hardly overlap)
+    # alone cannot do (they hardly overlap; judged on the first alignment)
     use_fg = params.use_foreground == "always" or (params.use_foreground == "auto" and res.overlap < 0.15)
-    rivals = [a[0] for a in res.alternatives if a[1] > 0.05][:10]
-    if rivals and rel_guess is None:
-        # several poses fit the walls about as well (long halls, corridors, symmetric
-        # rooms): the people decide, since only the true pose makes both sensors see
-        # them in the same places at (some) same times
-        best = None
-        first = 0.0
-        # (the rivals come refined from align; a refit here with the best pose's tuned trim
-        # would drag a low-overlap true pose away again)
-        for cand in [pose] + rivals:
-            score = _people_agreement(fa, oth, m_oth, cand, params, min_peak_ratio=1.3)
-            if cand is pose:
-                first = score
-            if best is None or score > best[1]:
-                best = (cand, score)
-        if best is not None and best[0] is not pose and best[1] > max(1.5 * first, 0.15):
-            res = icp.align(pa, pb, init=best[0], search_near_init=False, ref_view=_views(m_ref), mov_view=_views(m_oth),
-                            seed=params.seed, tune=params.tune)
-            pose = res.pose
-            warnings = [w for w in warnings if not w.startswith("ambiguous")] + [
-                w for w in res.warnings if w not in warnings]
-            warnings.append("pose chosen among similar fits by the people's movement")
+    pose = res.pose
+    if rel_guess is None:  # a pose from the site file is trusted over far-off rivals
+        pose, res, warnings = _people_pick_rival(pa, pb, res, warnings, fa, oth, m_oth, m_ref, params)
     pose, res, warnings = _people_pick_local(pa, pb, pose, res, warnings, fa, oth, m_oth, m_ref, params)
+    try:
+        pose, rmse, tres, it = _settle_time_and_pose(pa, pb, pose, res, fa, oth, m_oth, use_fg, params)
+    except _NoTimeOffset as e:
+        # the pose is still worth having; the clock is not known
+        warnings.append(f"time offset NOT found ({e}); written as 0")
+        fit = SensorFit(0.0, 0.0, 0.0, 0.0, res.rmse, res.overlap, res.keep, 0.0, float("nan"), warnings, 1,
+                        time_found=False)
+        return pose, fit
+    warnings += tres.warnings
+    fit = SensorFit(0.0, 0.0, 0.0, tres.offset_s * 1e3, rmse, res.overlap, res.keep, tres.score, tres.peak_ratio,
+                    warnings, it)
+    if params.drift_windows >= 2:
+        fit.drift_ppm, fit.offset_spread_ms, fit.time_offset_start_ms = _drift(
+            fa, foreground_points(oth, m_oth, pose, params), tres.offset_s, params)
+    return pose, fit
+
+
+def _align_backgrounds(pa: np.ndarray, pb: np.ndarray, m_ref: bg.BackgroundModel, m_oth: bg.BackgroundModel,
+                       init: Pose | None, params: CalibrationParams, search_near_init: bool = True,
+                       ) -> icp.AlignResult:
+    """Step 2: the other sensor's background points onto the reference's (global search
+    from `init`, or from nothing, then trimmed ICP)."""
+    return icp.align(pa, pb, init=init, search_near_init=search_near_init, ref_view=_views(m_ref),
+                     mov_view=_views(m_oth), seed=params.seed, tune=params.tune)
+
+
+def _people_pick_rival(pa: np.ndarray, pb: np.ndarray, res: icp.AlignResult, warnings: list[str],
+                       fa: temporal.Foreground, oth: SensorRecording, m_oth: bg.BackgroundModel,
+                       m_ref: bg.BackgroundModel, params: CalibrationParams,
+                       ) -> tuple[Pose, icp.AlignResult, list[str]]:
+    """Step 4 among the global search's rivals: when several poses fit the walls about as
+    well (long halls, corridors, symmetric rooms), the people decide, since only the true
+    pose makes both sensors see them in the same places at (some) same times."""
+    pose = res.pose
+    rivals = [a[0] for a in res.alternatives if a[1] > 0.05][:10]
+    if not rivals:
+        return pose, res, warnings
+    best = None
+    first = 0.0
+    # (the rivals come refined from align; a refit here with the best pose's tuned trim
+    # would drag a low-overlap true pose away again)
+    for cand in [pose] + rivals:
+        score = _people_agreement(fa, oth, m_oth, cand, params, min_peak_ratio=1.3)
+        if cand is pose:
+            first = score
+        if best is None or score > best[1]:
+            best = (cand, score)
+    if best is not None and best[0] is not pose and best[1] > max(1.5 * first, 0.15):
+        res = _align_backgrounds(pa, pb, m_ref, m_oth, best[0], params, search_near_init=False)
+        pose = res.pose
+        warnings = [w for w in warnings if not w.startswith("ambiguous")] + [
+            w for w in res.warnings if w not in warnings]
+        warnings.append("pose chosen among similar fits by the people's movement")
+    return pose, res, warnings
+
+
+class _NoTimeOffset(Exception):
+    """The first correlation of the people found no clock offset (the reason)."""
+
+
+def _settle_time_and_pose(pa: np.ndarray, pb: np.ndarray, pose: Pose, res: icp.AlignResult,
+                          fa: temporal.Foreground, oth: SensorRecording, m_oth: bg.BackgroundModel,
+                          use_fg: bool, params: CalibrationParams,
+                          ) -> tuple[Pose, float, temporal.OffsetResult, int]:
+    """Steps 3 and 5: the clock offset from the people seen by both sensors with the pose;
+    with `use_fg`, the time-aligned people then join the backgrounds in ICP, which moves
+    the pose and so the offset: repeated until both settle (at most params.iterations).
+
+    Returns (pose, ICP rmse, the last offset found, rounds); raises _NoTimeOffset when
+    the first round finds none (a later round that finds none keeps the previous one)."""
     offset_s: float | None = None
     tres = None
-    rmse, keep, overlap = res.rmse, res.keep, res.overlap
+    rmse, keep = res.rmse, res.keep
     it = 0
     for it in range(1, params.iterations + 1):  # noqa: B007 (reported)
         fb = foreground_points(oth, m_oth, pose, params)
@@ -290,10 +341,7 @@ def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.Backg
         except ValueError as e:
             if offset_s is not None:
                 break  # keep the estimate of the previous round
-            # the pose is still worth having; the clock is not known
-            warnings.append(f"time offset NOT found ({e}); written as 0")
-            fit = SensorFit(0.0, 0.0, 0.0, 0.0, rmse, overlap, keep, 0.0, float("nan"), warnings, it, time_found=False)
-            return pose, fit
+            raise _NoTimeOffset(str(e)) from e
         changed_t = offset_s is None or abs(tres.offset_s - offset_s) > 0.001
         offset_s = tres.offset_s
         if not use_fg:
@@ -310,13 +358,7 @@ def _calibrate_fixed(ref: SensorRecording, oth: SensorRecording, m_ref: bg.Backg
         if dt < 0.001 and dyaw < math.radians(0.01) and not changed_t:
             break
     assert tres is not None
-    warnings += tres.warnings
-    fit = SensorFit(0.0, 0.0, 0.0, offset_s * 1e3, rmse, overlap, keep, tres.score, tres.peak_ratio,
-                    warnings, it)
-    if params.drift_windows >= 2:
-        fit.drift_ppm, fit.offset_spread_ms, fit.time_offset_start_ms = _drift(
-            fa, foreground_points(oth, m_oth, pose, params), offset_s, params)
-    return pose, fit
+    return pose, rmse, tres, it
 
 
 def _people_agreement(fa: temporal.Foreground, oth: SensorRecording, m_oth: bg.BackgroundModel, pose: Pose,
@@ -350,8 +392,7 @@ def _people_pick_local(pa: np.ndarray, pb: np.ndarray, pose: Pose, res: icp.Alig
     base = _people_agreement(fa, oth, m_oth, pose, params)
     cands = sorted(((_people_agreement(fa, oth, m_oth, q, params), q) for q in local), key=lambda t: -t[0])
     if cands[0][0] > base + 0.05:
-        res = icp.align(pa, pb, init=cands[0][1], search_near_init=False, ref_view=_views(m_ref),
-                        mov_view=_views(m_oth), seed=params.seed, tune=params.tune)
+        res = _align_backgrounds(pa, pb, m_ref, m_oth, cands[0][1], params, search_near_init=False)
         warnings = warnings + [f"ICP had another minimum {icp.pose_distance(res.pose, pose)[0] * 100:.0f} cm away; "
                                "the people's movement chose"]
         return res.pose, res, warnings

@@ -7,6 +7,7 @@ import argparse
 import importlib
 import sys
 
+from . import jit
 from .config import SiteError
 from .errors import EXIT_USER_ERROR, UserError, print_bug
 
@@ -51,6 +52,8 @@ def build_parser(load: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # before a command's module is imported: numba reads its cache folder at its own import
+    jit.configure_cache()
     argv = sys.argv[1:] if argv is None else argv
     chosen = next((a for a in argv if not a.startswith("-")), None)
     if chosen not in COMMANDS:

@@ -113,6 +113,9 @@ class BusConfig:
     listen: tuple[str, ...] = ()
     multicast_scouting: bool = False
     config_file: Path | None = None
+    # samples a live stage holds per input before it drops the oldest (~5 s of 50 Hz frames):
+    # a stage that falls behind catches up with fresh data instead of lagging ever more
+    live_backlog: int = 256
 
 
 @dataclass(frozen=True)

@@ -112,6 +112,22 @@ def typed_decoder(typ: type[T]) -> Callable[[bytes], T]:
     return decode
 
 
+class _Envelope(msgspec.Struct):
+    seq: int
+
+
+_ENVELOPE_DECODER = msgspec.msgpack.Decoder(_Envelope)
+
+
+def envelope_seq(data: bytes) -> int | None:
+    """The `seq` of a message that may not decode otherwise (a field of the wrong type, one
+    missing), the rest skipped unread; None when not even that can be read."""
+    try:
+        return _ENVELOPE_DECODER.decode(data).seq
+    except msgspec.DecodeError:
+        return None
+
+
 def encode(msg: dict[str, Any], check: bool = True) -> bytes:
     if check:
         validate(msg)

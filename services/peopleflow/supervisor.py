@@ -112,6 +112,9 @@ def check_endpoint_free(endpoint: str) -> None:
     if proto != "tcp" or not port.isdigit():
         return
     with socket.socket() as s:
+        # SO_REUSEADDR: the last run's connections in TIME_WAIT are no user of the port (a run
+        # straight after another, from cron or after a crash, must work); a listener still is.
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host or "127.0.0.1", int(port)))
         except OSError:

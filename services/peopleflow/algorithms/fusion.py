@@ -170,10 +170,15 @@ def _sees_through(x, y, yaw, angle_min, inc, ranges, xy, margin, max_range, out)
 
 def visible(free: list[FreeSpace], xy: np.ndarray, margin_m: float = 0.3, max_range_m: float = 10.0) -> np.ndarray:
     """True where at least one sensor's last scan passes beyond the points."""
-    p = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
+    # floats and one array type whatever the caller gave (ints, float32, read-only or strided
+    # points): numba compiles the kernel anew for each type, in the middle of a frame
+    p = np.require(np.asarray(xy, dtype=np.float64).reshape(-1, 2), requirements=("C", "A", "W"))
     out = np.zeros(len(p), dtype=np.bool_)
     for f in free:
-        _sees_through(f.x, f.y, f.yaw, f.angle_min, f.angle_increment, f.ranges, p, margin_m, max_range_m, out)
+        # ranges may be read-only (decoded from a message): warm_up loads both kernels
+        ranges = np.require(f.ranges, np.float32, ("C", "A"))
+        _sees_through(float(f.x), float(f.y), float(f.yaw), float(f.angle_min), float(f.angle_increment), ranges,
+                      p, float(margin_m), float(max_range_m), out)
     return out
 
 

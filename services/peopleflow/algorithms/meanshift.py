@@ -24,6 +24,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+KERNEL_ARRAY = ("C", "A", "W")  # what the kernels are compiled for: contiguous, aligned, writable
+
 
 @numba.njit(cache=True, nogil=True)
 def _kernel(p, w, starts, h, max_iter, tol):  # pragma: no cover - compiled
@@ -110,17 +112,20 @@ def mean_shift_groups(
     weights: optional per-point weights (e.g. detector scores) of the mean.
     tol: convergence threshold on the shift (default bandwidth / 1000, as sklearn).
     """
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    # one array type into the kernel whatever comes in (read-only buffers, float32, strided):
+    # numba compiles the kernel again for each new type, in the middle of a frame
+    p = np.require(np.asarray(points, dtype=np.float64).reshape(-1, 2), requirements=KERNEL_ARRAY)
     n = len(p)
     if bandwidth <= 0:
         raise ValueError("bandwidth must be positive")
     if n == 0:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
-    w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64).reshape(n)
+    w = np.ones(n) if weights is None else np.require(np.asarray(weights, dtype=np.float64).reshape(n),
+                                                      requirements=KERNEL_ARRAY)
     tol = bandwidth * 1e-3 if tol is None else float(tol)
     if groups is None:
         starts = np.array([0, n], dtype=np.int64)
-        return _kernel(np.ascontiguousarray(p), np.ascontiguousarray(w), starts, float(bandwidth), int(max_iter), tol)
+        return _kernel(p, w, starts, float(bandwidth), int(max_iter), tol)
     g = np.asarray(groups, dtype=np.int64).reshape(n)
     if g.min() < 0:
         raise ValueError("groups must be >= 0")
@@ -128,8 +133,7 @@ def mean_shift_groups(
     if order is not None:
         p, w, g = p[order], w[order], g[order]
     starts = np.concatenate([[0], np.cumsum(np.bincount(g))]).astype(np.int64)
-    labels, centres, cgroup = _kernel(np.ascontiguousarray(p), np.ascontiguousarray(w), starts,
-                                      float(bandwidth), int(max_iter), tol)
+    labels, centres, cgroup = _kernel(p, w, starts, float(bandwidth), int(max_iter), tol)
     if order is not None:
         back = np.empty_like(labels)
         back[order] = labels

@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
+from .meanshift import KERNEL_ARRAY, mean_shift_groups
 from .meanshift import _kernel as _mean_shift_kernel
-from .meanshift import mean_shift_groups
 
 
 @dataclass(frozen=True)
@@ -265,8 +265,11 @@ def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarr
     if priors is None or not len(priors):
         return group_legs_frames([legs], p)[0]  # the one level-2 path fusion runs
     xy = np.array([v for lg in legs for v in (lg.x, lg.y)], dtype=np.float64).reshape(-1, 2)
-    ks, ia, ib = group_with_priors(xy, np.ascontiguousarray(priors, dtype=np.float64).reshape(-1, 2), p.prior_gate_m,
-                                   p.single_leg_cost_m, p.exclusive_margin_m, p.max_leg_distance_m, p.person_bandwidth_m)
+    # floats and one array type whatever the caller gave: numba compiles anew for each type
+    pri = np.require(np.asarray(priors, dtype=np.float64).reshape(-1, 2), requirements=KERNEL_ARRAY)
+    ks, ia, ib = group_with_priors(xy, pri, float(p.prior_gate_m), float(p.single_leg_cost_m),
+                                   float(p.exclusive_margin_m), float(p.max_leg_distance_m),
+                                   float(p.person_bandwidth_m))
     return [_person(legs, (i,) if j < 0 else (i, j), p, prior=k)
             for k, i, j in zip(ks.tolist(), ia.tolist(), ib.tolist(), strict=True)]
 
@@ -368,7 +371,7 @@ def group_legs_frames(legs: Sequence[list[Leg]], p: ClusterParams | None = None)
     frame_of = np.repeat(np.arange(len(legs)), sizes)
     labels, _, _ = mean_shift_groups(xy, frame_of, p.person_bandwidth_m)
     # a frame's modes are numbered after the previous frame's: people come out frame by frame
-    a, b = _split_modes(xy, labels, p.max_leg_distance_m)
+    a, b = _split_modes(xy, labels, float(p.max_leg_distance_m))
     fl = frame_of.tolist()
     for i, j in zip(a.tolist(), b.tolist(), strict=True):
         out[fl[i]].append(_person(flat, (i,) if j < 0 else (i, j), p))

@@ -28,11 +28,15 @@ How it runs: the tracks are rows of three arrays (float and int fields, and each
 speed window as a ring of its last detections), in order of birth, and the steps above
 are compiled kernels over them (numba, like the clustering): a frame's handful of
 tracks cost the Python interpreter ~40 us each in plain objects, the kernels a few. The
-assignment itself stays with scipy, called from Python when two gated pairs compete.
+arrays' columns are named by the IntEnums below (TrackF, TrackI, Win, Det, Pair, Par,
+OutF, OutI). The assignment itself stays with scipy, called from Python (`assign`) when
+two gated pairs compete.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import enum
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -101,41 +105,153 @@ class TrackOut:
     last_y: float
 
 
-# --- a track: one row of F (float64) and Z (int64), its speed window one plane of W ---
-(PX, PY, VX, VY, PA, PB, PC, FIRST_T, FIRST_X, FIRST_Y, LAST_T, LAST_X, LAST_Y, STATE_SINCE, HEADING,
- NEAR_SINCE, ABSENT, LAX, LAY, LBX, LBY, WT0, WX0, WY0, S0, S1, S2, S3, S4, S5) = range(30)
-NF = 30
-# P*: per-axis covariance (pos var, pos-vel cov, vel var); NEAR_SINCE NaN: not near another;
-# L*: the legs of the last detection (NLEGS of them); W*0: origin of the window's sums S0..S5
-(ID, HITS, FRAMES, CONFIRMED, WALKING, HEADING_KNOWN, NLEGS, SEEN, WLEN, WHEAD, WADDS) = range(11)
-NI = 11
-# --- a detection: one row of D ---
-(DX, DY, DSCORE, DNLEGS, DAX, DAY, DBX, DBY, DPRIOR, DUSED) = range(10)  # DUSED: a track took it
-ND = 10
-# --- the parameters, one vector for the kernels ---
-(P_GATE, P_GROWTH, P_MAX_GATE, P_RECENT, P_CONFIRM_HITS, P_CONFIRM_AGE, P_TENTATIVE, P_DELETE, P_REPORT, P_DECAY,
- P_BIRTH_SCORE, P_CLEAR, P_CLEAR_PAIR, P_MERGE, P_MERGE_S, P_MERGE_LEGS, P_Q, P_R, P_INIT_SPEED, P_STOP, P_WALK,
- P_HOLD, P_WINDOW, P_HEADING_SMOOTH, P_REGROUP, P_ABSENT_REPORT, P_ABSENT_DELETE, C_PRIOR_GATE, C_SINGLE, C_MARGIN,
- C_MAX_LEG, C_BANDWIDTH, C_ONE_LEG, C_TWO_LEG) = range(34)
+class _Columns(enum.IntEnum):
+    """Indices into one of the tracker's arrays, numbered from 0 in the order written.
+
+    IntEnum, not bare integers: a newcomer reads F[r, TrackF.PX], and the sizes follow
+    from the names (len(TrackF)). numba compiles IntEnum members to integer constants, so
+    the kernels index by name at no cost.
+    """
+
+    @staticmethod
+    def _generate_next_value_(name, start, count, last_values):
+        return count
+
+
+# --- a track: one row of F (float64) and of Z (int64), its speed window one plane of W ---
+class TrackF(_Columns):
+    PX = enum.auto()  # position (predicted, then updated), m
+    PY = enum.auto()  # (PX and PY adjacent: F[:, PX:PY + 1] are the positions)
+    VX = enum.auto()  # velocity, m/s
+    VY = enum.auto()
+    PA = enum.auto()  # covariance, shared by both axes: position variance,
+    PB = enum.auto()  # ... position-velocity covariance,
+    PC = enum.auto()  # ... velocity variance
+    FIRST_T = enum.auto()  # birth: time (s after the first frame) and place
+    FIRST_X = enum.auto()
+    FIRST_Y = enum.auto()
+    LAST_T = enum.auto()  # last detection: time and place
+    LAST_X = enum.auto()
+    LAST_Y = enum.auto()
+    STATE_SINCE = enum.auto()  # when the speed last agreed with the motion state (a change waits state_hold_s from it)
+    HEADING = enum.auto()  # rad (valid when TrackI.HEADING_KNOWN)
+    NEAR_SINCE = enum.auto()  # since when it has been close to an older track; NaN: not near one
+    ABSENT = enum.auto()  # seconds unseen where the sensors see through its place
+    LAX = enum.auto()  # the legs of the last detection (TrackI.NLEGS of them): leg A,
+    LAY = enum.auto()
+    LBX = enum.auto()  # ... leg B
+    LBY = enum.auto()
+    WT0 = enum.auto()  # origin (t, x, y) of the speed window's sums S0..S5
+    WX0 = enum.auto()
+    WY0 = enum.auto()
+    S0 = enum.auto()  # the window's regression sums relative to the origin: sum dt,
+    S1 = enum.auto()  # ... sum dx,
+    S2 = enum.auto()  # ... sum dy,
+    S3 = enum.auto()  # ... sum dt^2,
+    S4 = enum.auto()  # ... sum dt dx,
+    S5 = enum.auto()  # ... sum dt dy (S0..S5 adjacent: one slice)
+
+
+class TrackI(_Columns):
+    ID = enum.auto()
+    HITS = enum.auto()  # detections taken
+    FRAMES = enum.auto()  # frames lived
+    CONFIRMED = enum.auto()
+    WALKING = enum.auto()  # motion state: 1 walk, 0 stop
+    HEADING_KNOWN = enum.auto()
+    NLEGS = enum.auto()  # legs of the last detection (0-2)
+    SEEN = enum.auto()  # took a detection this frame
+    WLEN = enum.auto()  # speed window: detections in the ring,
+    WHEAD = enum.auto()  # ... where the oldest is,
+    WADDS = enum.auto()  # ... additions since the sums were last summed afresh
+
+
+class Win(_Columns):
+    """A speed window entry: one detection (W[r, k, Win.T], ...)."""
+
+    T = enum.auto()
+    X = enum.auto()
+    Y = enum.auto()
+
+
+# --- a detection: one row of D (people.Person's fields, at most two legs, flattened) ---
+class Det(_Columns):
+    X = enum.auto()
+    Y = enum.auto()
+    SCORE = enum.auto()
+    NLEGS = enum.auto()
+    AX = enum.auto()  # leg A
+    AY = enum.auto()
+    BX = enum.auto()  # leg B
+    BY = enum.auto()
+    PRIOR = enum.auto()  # id of the track it was regrouped with as a prior, -1: none
+    USED = enum.auto()  # a track took it
+
+
+ND = len(Det)
+
+
+# --- a gated (track, detection) pair: one row of _gated_pairs' output ---
+class Pair(_Columns):
+    ROW = enum.auto()  # the track's row of F and Z
+    DET = enum.auto()  # the detection's row of D
+    COST = enum.auto()
+    I = enum.auto()  # noqa: E741 (the stage's cost matrix: row index, ...)
+    J = enum.auto()  # ... column index
+
+
+NPAIR = len(Pair)  # (sizes as module constants: numba takes len() of arrays, not of enums)
+
+
+# --- the parameters, one vector for the kernels: each member is the field of its name
+# (lower case) of TrackerParams or, for the regrouping's, of people.ClusterParams ---
+class Par(_Columns):
+    GATE_M = enum.auto()
+    GATE_GROWTH_MPS = enum.auto()
+    MAX_GATE_M = enum.auto()
+    RECENT_S = enum.auto()
+    CONFIRM_HITS = enum.auto()
+    CONFIRM_AGE_S = enum.auto()
+    TENTATIVE_UNSEEN_S = enum.auto()
+    DELETE_UNSEEN_S = enum.auto()
+    REPORT_UNSEEN_S = enum.auto()
+    COAST_DECAY_S = enum.auto()
+    BIRTH_MIN_SCORE = enum.auto()
+    BIRTH_CLEARANCE_M = enum.auto()
+    BIRTH_CLEARANCE_PAIR_M = enum.auto()
+    MERGE_M = enum.auto()
+    MERGE_S = enum.auto()
+    MERGE_LEGS_M = enum.auto()
+    Q_ACCEL = enum.auto()
+    R_MEAS_M = enum.auto()
+    INIT_SPEED_STD = enum.auto()
+    STOP_SPEED = enum.auto()
+    WALK_SPEED = enum.auto()
+    STATE_HOLD_S = enum.auto()
+    SPEED_WINDOW_S = enum.auto()
+    HEADING_SMOOTH = enum.auto()
+    REGROUP = enum.auto()
+    ABSENT_REPORT_S = enum.auto()
+    ABSENT_DELETE_S = enum.auto()
+    PRIOR_GATE_M = enum.auto()  # ClusterParams from here on
+    SINGLE_LEG_COST_M = enum.auto()
+    EXCLUSIVE_MARGIN_M = enum.auto()
+    MAX_LEG_DISTANCE_M = enum.auto()
+    PERSON_BANDWIDTH_M = enum.auto()
+    ONE_LEG_SCORE = enum.auto()
+    TWO_LEG_SCORE = enum.auto()
 
 
 def _param_vector(p: TrackerParams, c: ClusterParams) -> np.ndarray:
-    v = np.full(C_TWO_LEG + 1, np.nan)
-    for i, value in (
-        (P_GATE, p.gate_m), (P_GROWTH, p.gate_growth_mps), (P_MAX_GATE, p.max_gate_m), (P_RECENT, p.recent_s),
-        (P_CONFIRM_HITS, p.confirm_hits), (P_CONFIRM_AGE, p.confirm_age_s), (P_TENTATIVE, p.tentative_unseen_s),
-        (P_DELETE, p.delete_unseen_s), (P_REPORT, p.report_unseen_s), (P_DECAY, p.coast_decay_s),
-        (P_BIRTH_SCORE, p.birth_min_score), (P_CLEAR, p.birth_clearance_m), (P_CLEAR_PAIR, p.birth_clearance_pair_m),
-        (P_MERGE, p.merge_m), (P_MERGE_S, p.merge_s), (P_MERGE_LEGS, p.merge_legs_m), (P_Q, p.q_accel),
-        (P_R, p.r_meas_m), (P_INIT_SPEED, p.init_speed_std), (P_STOP, p.stop_speed), (P_WALK, p.walk_speed),
-        (P_HOLD, p.state_hold_s), (P_WINDOW, p.speed_window_s), (P_HEADING_SMOOTH, p.heading_smooth),
-        (P_REGROUP, float(p.regroup)), (P_ABSENT_REPORT, p.absent_report_s), (P_ABSENT_DELETE, p.absent_delete_s),
-        (C_PRIOR_GATE, c.prior_gate_m), (C_SINGLE, c.single_leg_cost_m), (C_MARGIN, c.exclusive_margin_m),
-        (C_MAX_LEG, c.max_leg_distance_m), (C_BANDWIDTH, c.person_bandwidth_m), (C_ONE_LEG, c.one_leg_score),
-        (C_TWO_LEG, c.two_leg_score),
-    ):
-        v[i] = value
-    assert not np.isnan(v).any(), "a kernel parameter without a value"
+    """The kernels' parameter vector: Par.X is p.x, or c.x for the regrouping's."""
+    names = {f.name for f in dataclasses.fields(p)}
+    # every tracker parameter reaches the kernels: one missing from Par would be silently ignored
+    missing = names - {m.name.lower() for m in Par}
+    assert not missing, f"tracker parameters without a Par member: {sorted(missing)}"
+    v = np.empty(len(Par))
+    for m in Par:
+        name = m.name.lower()
+        v[m] = float(getattr(p if name in names else c, name))
     return v
 
 
@@ -168,67 +284,67 @@ def _wrap(a):  # pragma: no cover - compiled
 def _predict_regroup(F, Z, n, t, dt, D, pp):  # pragma: no cover - compiled
     """Steps 1 and 2: every track predicted to t; the detections' legs regrouped with the
     recently seen tracks as priors. Returns the detections and the rows of the recent tracks."""
-    q = pp[P_Q]
+    q = pp[Par.Q_ACCEL]
     for r in range(n):
         if dt > 0:
-            a, b, c = F[r, PA], F[r, PB], F[r, PC]
-            F[r, PA] = a + 2 * dt * b + dt * dt * c + q * math.pow(dt, 3.0) / 3
-            F[r, PB] = b + dt * c + q * dt * dt / 2
-            F[r, PC] = c + q * dt
-            F[r, PX] += dt * F[r, VX]
-            F[r, PY] += dt * F[r, VY]
-            if t - F[r, LAST_T] > 0.3 and pp[P_DECAY] > 0:
-                f = math.exp(-dt / pp[P_DECAY])
-                F[r, VX] *= f
-                F[r, VY] *= f
-        Z[r, SEEN] = 0
+            a, b, c = F[r, TrackF.PA], F[r, TrackF.PB], F[r, TrackF.PC]
+            F[r, TrackF.PA] = a + 2 * dt * b + dt * dt * c + q * math.pow(dt, 3.0) / 3
+            F[r, TrackF.PB] = b + dt * c + q * dt * dt / 2
+            F[r, TrackF.PC] = c + q * dt
+            F[r, TrackF.PX] += dt * F[r, TrackF.VX]
+            F[r, TrackF.PY] += dt * F[r, TrackF.VY]
+            if t - F[r, TrackF.LAST_T] > 0.3 and pp[Par.COAST_DECAY_S] > 0:
+                f = math.exp(-dt / pp[Par.COAST_DECAY_S])
+                F[r, TrackF.VX] *= f
+                F[r, TrackF.VY] *= f
+        Z[r, TrackI.SEEN] = 0
     recent = np.empty(n, np.int64)
     nrecent = 0
     prior_rows = np.empty(n, np.int64)
     npriors = 0
     for r in range(n):
-        if t - F[r, LAST_T] <= pp[P_RECENT] + dt:
+        if t - F[r, TrackF.LAST_T] <= pp[Par.RECENT_S] + dt:
             recent[nrecent] = r
             nrecent += 1
-            if Z[r, CONFIRMED] or Z[r, HITS] >= 2:
+            if Z[r, TrackI.CONFIRMED] or Z[r, TrackI.HITS] >= 2:
                 prior_rows[npriors] = r
                 npriors += 1
     m = D.shape[0]
-    if pp[P_REGROUP] == 0.0 or m == 0 or npriors == 0:
+    if pp[Par.REGROUP] == 0.0 or m == 0 or npriors == 0:
         return D, recent[:nrecent]
     nl = 0
     for d in range(m):
-        nl += max(int(D[d, DNLEGS]), 1)
+        nl += max(int(D[d, Det.NLEGS]), 1)
     lxy = np.empty((nl, 2))
     lsc = np.empty(nl)
     k = 0
     for d in range(m):  # a detection's legs (or, without legs, its position) with its score
-        c = int(D[d, DNLEGS])
-        lxy[k, 0], lxy[k, 1] = (D[d, DX], D[d, DY]) if c == 0 else (D[d, DAX], D[d, DAY])
-        lsc[k] = D[d, DSCORE]
+        c = int(D[d, Det.NLEGS])
+        lxy[k, 0], lxy[k, 1] = (D[d, Det.X], D[d, Det.Y]) if c == 0 else (D[d, Det.AX], D[d, Det.AY])
+        lsc[k] = D[d, Det.SCORE]
         k += 1
         if c == 2:
-            lxy[k, 0], lxy[k, 1] = D[d, DBX], D[d, DBY]
-            lsc[k] = D[d, DSCORE]
+            lxy[k, 0], lxy[k, 1] = D[d, Det.BX], D[d, Det.BY]
+            lsc[k] = D[d, Det.SCORE]
             k += 1
     pxy = np.empty((npriors, 2))
     for i in range(npriors):
-        pxy[i, 0], pxy[i, 1] = F[prior_rows[i], PX], F[prior_rows[i], PY]
-    ks, ia, ib = group_with_priors(lxy, pxy, pp[C_PRIOR_GATE], pp[C_SINGLE], pp[C_MARGIN], pp[C_MAX_LEG], pp[C_BANDWIDTH])
+        pxy[i, 0], pxy[i, 1] = F[prior_rows[i], TrackF.PX], F[prior_rows[i], TrackF.PY]
+    ks, ia, ib = group_with_priors(lxy, pxy, pp[Par.PRIOR_GATE_M], pp[Par.SINGLE_LEG_COST_M], pp[Par.EXCLUSIVE_MARGIN_M], pp[Par.MAX_LEG_DISTANCE_M], pp[Par.PERSON_BANDWIDTH_M])
     out = np.zeros((ks.size, ND))
     for q in range(ks.size):
         a, b = ia[q], ib[q]
         if b < 0:
-            out[q, DX], out[q, DY] = lxy[a, 0], lxy[a, 1]
-            out[q, DSCORE] = pp[C_ONE_LEG] * lsc[a]
-            out[q, DNLEGS] = 1
-            out[q, DAX], out[q, DAY] = lxy[a, 0], lxy[a, 1]
+            out[q, Det.X], out[q, Det.Y] = lxy[a, 0], lxy[a, 1]
+            out[q, Det.SCORE] = pp[Par.ONE_LEG_SCORE] * lsc[a]
+            out[q, Det.NLEGS] = 1
+            out[q, Det.AX], out[q, Det.AY] = lxy[a, 0], lxy[a, 1]
         else:
-            out[q, DX], out[q, DY] = (lxy[a, 0] + lxy[b, 0]) / 2, (lxy[a, 1] + lxy[b, 1]) / 2
-            out[q, DSCORE] = pp[C_TWO_LEG] * ((lsc[a] + lsc[b]) / 2)
-            out[q, DNLEGS] = 2
-            out[q, DAX], out[q, DAY], out[q, DBX], out[q, DBY] = lxy[a, 0], lxy[a, 1], lxy[b, 0], lxy[b, 1]
-        out[q, DPRIOR] = Z[prior_rows[ks[q]], ID] if ks[q] >= 0 else -1
+            out[q, Det.X], out[q, Det.Y] = (lxy[a, 0] + lxy[b, 0]) / 2, (lxy[a, 1] + lxy[b, 1]) / 2
+            out[q, Det.SCORE] = pp[Par.TWO_LEG_SCORE] * ((lsc[a] + lsc[b]) / 2)
+            out[q, Det.NLEGS] = 2
+            out[q, Det.AX], out[q, Det.AY], out[q, Det.BX], out[q, Det.BY] = lxy[a, 0], lxy[a, 1], lxy[b, 0], lxy[b, 1]
+        out[q, Det.PRIOR] = Z[prior_rows[ks[q]], TrackI.ID] if ks[q] >= 0 else -1
     return out, recent[:nrecent]
 
 
@@ -239,21 +355,21 @@ def _gated_pairs(F, Z, rows, gates, D, cols, prior_bonus):  # pragma: no cover -
     costs that track half its distance), whether two of them compete (share a track or a
     detection), and the problem's size (rows, cols)."""
     n, m = rows.size, cols.size
-    pairs = np.empty((n * m, 5))
+    pairs = np.empty((n * m, NPAIR))
     col_taken = np.zeros(m, np.bool_)
     competing = False
     k = 0
     for i in range(n):
         r = rows[i]
-        px, py, tid = F[r, PX], F[r, PY], Z[r, ID]
+        px, py, tid = F[r, TrackF.PX], F[r, TrackF.PY], Z[r, TrackI.ID]
         row_taken = False
         for jj in range(m):
             j = cols[jj]
-            c = math.hypot(px - D[j, DX], py - D[j, DY])
-            if prior_bonus and D[j, DPRIOR] == tid:
+            c = math.hypot(px - D[j, Det.X], py - D[j, Det.Y])
+            if prior_bonus and D[j, Det.PRIOR] == tid:
                 c *= 0.5
             if c <= gates[i]:
-                pairs[k, 0], pairs[k, 1], pairs[k, 2], pairs[k, 3], pairs[k, 4] = r, j, c, i, jj
+                pairs[k, Pair.ROW], pairs[k, Pair.DET], pairs[k, Pair.COST], pairs[k, Pair.I], pairs[k, Pair.J] = r, j, c, i, jj
                 k += 1
                 competing = competing or row_taken or col_taken[jj]
                 row_taken = col_taken[jj] = True
@@ -264,7 +380,7 @@ def _gated_pairs(F, Z, rows, gates, D, cols, prior_bonus):  # pragma: no cover -
 def _cost_matrix(pairs, n, m):  # pragma: no cover - compiled
     cost = np.full((n, m), BIG)
     for q in range(pairs.shape[0]):
-        cost[int(pairs[q, 3]), int(pairs[q, 4])] = pairs[q, 2]
+        cost[int(pairs[q, Pair.I]), int(pairs[q, Pair.J])] = pairs[q, Pair.COST]
     return cost
 
 
@@ -276,7 +392,7 @@ def _chosen(pairs, cost, r, k):  # pragma: no cover - compiled
     for q in range(r.size):
         if cost[r[q], k[q]] < BIG:
             for p in range(pairs.shape[0]):
-                if pairs[p, 3] == r[q] and pairs[p, 4] == k[q]:
+                if pairs[p, Pair.I] == r[q] and pairs[p, Pair.J] == k[q]:
                     out[c] = pairs[p]
                     c += 1
                     break
@@ -286,22 +402,22 @@ def _chosen(pairs, cost, r, k):  # pragma: no cover - compiled
 @numba.njit(cache=True, nogil=True)
 def _hits(F, Z, W, D, matches, t, pp):  # pragma: no cover - compiled
     for q in range(matches.shape[0]):
-        j = int(matches[q, 1])
-        _hit(F, Z, W, int(matches[q, 0]), D, j, t, pp)
-        D[j, DUSED] = 1.0
+        j = int(matches[q, Pair.DET])
+        _hit(F, Z, W, int(matches[q, Pair.ROW]), D, j, t, pp)
+        D[j, Det.USED] = 1.0
 
 
 @numba.njit(cache=True, nogil=True)
 def _window_term(F, W, r, k, sign):  # pragma: no cover - compiled
     """Window entry k into (sign 1) or out of (sign -1) the track's regression sums,
     relative to the sums' origin (negating a term is exact: out undoes in bit for bit)."""
-    d, u, v = W[r, k, 0] - F[r, WT0], W[r, k, 1] - F[r, WX0], W[r, k, 2] - F[r, WY0]
-    F[r, S0] += sign * d
-    F[r, S1] += sign * u
-    F[r, S2] += sign * v
-    F[r, S3] += sign * (d * d)
-    F[r, S4] += sign * (d * u)
-    F[r, S5] += sign * (d * v)
+    d, u, v = W[r, k, Win.T] - F[r, TrackF.WT0], W[r, k, Win.X] - F[r, TrackF.WX0], W[r, k, Win.Y] - F[r, TrackF.WY0]
+    F[r, TrackF.S0] += sign * d
+    F[r, TrackF.S1] += sign * u
+    F[r, TrackF.S2] += sign * v
+    F[r, TrackF.S3] += sign * (d * d)
+    F[r, TrackF.S4] += sign * (d * u)
+    F[r, TrackF.S5] += sign * (d * v)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -309,27 +425,27 @@ def _window_add(F, Z, W, r, t, x, y, window_s):  # pragma: no cover - compiled
     """A detection into the track's speed window: the regression's sums follow the
     detections as they come and go (relative to an origin near them, re-based now and then)."""
     cap = W.shape[1]
-    ln, hd = Z[r, WLEN], Z[r, WHEAD]
+    ln, hd = Z[r, TrackI.WLEN], Z[r, TrackI.WHEAD]
     if ln == cap:  # full: the oldest goes first
         _window_term(F, W, r, hd, -1.0)
         hd = (hd + 1) % cap
         ln -= 1
     pos = (hd + ln) % cap
-    W[r, pos, 0], W[r, pos, 1], W[r, pos, 2] = t, x, y
+    W[r, pos, Win.T], W[r, pos, Win.X], W[r, pos, Win.Y] = t, x, y
     ln += 1
     lo = t - window_s
-    while W[r, hd, 0] < lo:
+    while W[r, hd, Win.T] < lo:
         _window_term(F, W, r, hd, -1.0)
         hd = (hd + 1) % cap
         ln -= 1
-    Z[r, WLEN], Z[r, WHEAD] = ln, hd
-    Z[r, WADDS] += 1
-    if Z[r, WADDS] >= REBASE_EVERY or ln == 1:
+    Z[r, TrackI.WLEN], Z[r, TrackI.WHEAD] = ln, hd
+    Z[r, TrackI.WADDS] += 1
+    if Z[r, TrackI.WADDS] >= REBASE_EVERY or ln == 1:
         # re-based on the newest detection: the sums again from the window's detections
-        Z[r, WADDS] = 0
+        Z[r, TrackI.WADDS] = 0
         newest = (hd + ln - 1) % cap
-        F[r, WT0], F[r, WX0], F[r, WY0] = W[r, newest, 0], W[r, newest, 1], W[r, newest, 2]
-        F[r, S0:S5 + 1] = 0.0
+        F[r, TrackF.WT0], F[r, TrackF.WX0], F[r, TrackF.WY0] = W[r, newest, Win.T], W[r, newest, Win.X], W[r, newest, Win.Y]
+        F[r, TrackF.S0:TrackF.S5 + 1] = 0.0
         for e in range(ln):
             _window_term(F, W, r, (hd + e) % cap, 1.0)
     else:
@@ -340,46 +456,46 @@ def _window_add(F, Z, W, r, t, x, y, window_s):  # pragma: no cover - compiled
 def _speed(F, Z, W, r, window_s):  # pragma: no cover - compiled
     """Least-squares speed of the window's detections (robust to gait sway); the filter's
     speed while the window holds too little (under 3 detections or a quarter of its span)."""
-    m = Z[r, WLEN]
+    m = Z[r, TrackI.WLEN]
     if m >= 3:
         cap = W.shape[1]
-        hd = Z[r, WHEAD]
-        if W[r, (hd + m - 1) % cap, 0] - W[r, hd, 0] >= 0.25 * window_s:
-            st, sx, sy, stt, stx, sty = F[r, S0], F[r, S1], F[r, S2], F[r, S3], F[r, S4], F[r, S5]
+        hd = Z[r, TrackI.WHEAD]
+        if W[r, (hd + m - 1) % cap, Win.T] - W[r, hd, Win.T] >= 0.25 * window_s:
+            st, sx, sy, stt, stx, sty = F[r, TrackF.S0], F[r, TrackF.S1], F[r, TrackF.S2], F[r, TrackF.S3], F[r, TrackF.S4], F[r, TrackF.S5]
             den = m * stt - st * st
             if den <= 0:
                 return 0.0
             return math.hypot(m * stx - st * sx, m * sty - st * sy) / den
-    return math.hypot(F[r, VX], F[r, VY])
+    return math.hypot(F[r, TrackF.VX], F[r, TrackF.VY])
 
 
 @numba.njit(cache=True, nogil=True)
 def _hit(F, Z, W, r, D, j, t, pp):  # pragma: no cover - compiled
     """Track r sees detection j: Kalman update (both axes share one 2x2 covariance), legs, window."""
-    zx, zy = D[j, DX], D[j, DY]
-    a, b, c = F[r, PA], F[r, PB], F[r, PC]
-    s = a + pp[P_R] * pp[P_R]
+    zx, zy = D[j, Det.X], D[j, Det.Y]
+    a, b, c = F[r, TrackF.PA], F[r, TrackF.PB], F[r, TrackF.PC]
+    s = a + pp[Par.R_MEAS_M] * pp[Par.R_MEAS_M]
     k0, k1 = a / s, b / s
-    ix, iy = zx - F[r, PX], zy - F[r, PY]
-    F[r, PX] += k0 * ix
-    F[r, PY] += k0 * iy
-    F[r, VX] += k1 * ix
-    F[r, VY] += k1 * iy
-    F[r, PA], F[r, PB], F[r, PC] = (1 - k0) * a, (1 - k0) * b, c - k1 * b
-    Z[r, HITS] += 1
-    F[r, LAST_T], F[r, LAST_X], F[r, LAST_Y] = t, zx, zy
-    Z[r, NLEGS] = int(D[j, DNLEGS])
-    F[r, LAX], F[r, LAY], F[r, LBX], F[r, LBY] = D[j, DAX], D[j, DAY], D[j, DBX], D[j, DBY]
-    _window_add(F, Z, W, r, t, zx, zy, pp[P_WINDOW])
-    Z[r, SEEN] = 1
-    F[r, ABSENT] = 0.0
+    ix, iy = zx - F[r, TrackF.PX], zy - F[r, TrackF.PY]
+    F[r, TrackF.PX] += k0 * ix
+    F[r, TrackF.PY] += k0 * iy
+    F[r, TrackF.VX] += k1 * ix
+    F[r, TrackF.VY] += k1 * iy
+    F[r, TrackF.PA], F[r, TrackF.PB], F[r, TrackF.PC] = (1 - k0) * a, (1 - k0) * b, c - k1 * b
+    Z[r, TrackI.HITS] += 1
+    F[r, TrackF.LAST_T], F[r, TrackF.LAST_X], F[r, TrackF.LAST_Y] = t, zx, zy
+    Z[r, TrackI.NLEGS] = int(D[j, Det.NLEGS])
+    F[r, TrackF.LAX], F[r, TrackF.LAY], F[r, TrackF.LBX], F[r, TrackF.LBY] = D[j, Det.AX], D[j, Det.AY], D[j, Det.BX], D[j, Det.BY]
+    _window_add(F, Z, W, r, t, zx, zy, pp[Par.SPEED_WINDOW_S])
+    Z[r, TrackI.SEEN] = 1
+    F[r, TrackF.ABSENT] = 0.0
 
 
 @numba.njit(cache=True, nogil=True)
 def _stage1(F, Z, n, t, dt, D, pp):  # pragma: no cover - compiled
     """Steps 1-2, then stage 1's candidates: the recently seen tracks against every detection."""
     D, recent = _predict_regroup(F, Z, n, t, dt, D, pp)
-    pairs, competing, nr, nc = _gated_pairs(F, Z, recent, np.full(recent.size, pp[P_GATE]), D, np.arange(D.shape[0]), True)
+    pairs, competing, nr, nc = _gated_pairs(F, Z, recent, np.full(recent.size, pp[Par.GATE_M]), D, np.arange(D.shape[0]), True)
     return D, pairs, competing, nr, nc
 
 
@@ -392,50 +508,50 @@ def _stage2(F, Z, W, n, t, D, matches, pp):  # pragma: no cover - compiled
     gates = np.empty(n)
     k = 0
     for r in range(n):
-        if not Z[r, SEEN]:
+        if not Z[r, TrackI.SEEN]:
             coasting[k] = r
-            gates[k] = min(pp[P_GATE] + pp[P_GROWTH] * (t - F[r, LAST_T]), pp[P_MAX_GATE])
+            gates[k] = min(pp[Par.GATE_M] + pp[Par.GATE_GROWTH_MPS] * (t - F[r, TrackF.LAST_T]), pp[Par.MAX_GATE_M])
             k += 1
-    return _gated_pairs(F, Z, coasting[:k], gates[:k], D, np.flatnonzero(D[:, DUSED] == 0.0), False)
+    return _gated_pairs(F, Z, coasting[:k], gates[:k], D, np.flatnonzero(D[:, Det.USED] == 0.0), False)
 
 
 @numba.njit(cache=True, nogil=True)
 def _motion_state(F, Z, W, r, t, first, pp):  # pragma: no cover - compiled
-    v = _speed(F, Z, W, r, pp[P_WINDOW])
+    v = _speed(F, Z, W, r, pp[Par.SPEED_WINDOW_S])
     if first:
-        Z[r, WALKING] = 1 if v > 0.5 * (pp[P_STOP] + pp[P_WALK]) else 0
-        F[r, STATE_SINCE] = t
+        Z[r, TrackI.WALKING] = 1 if v > 0.5 * (pp[Par.STOP_SPEED] + pp[Par.WALK_SPEED]) else 0
+        F[r, TrackF.STATE_SINCE] = t
         return
-    crossing = v < pp[P_STOP] if Z[r, WALKING] else v > pp[P_WALK]
+    crossing = v < pp[Par.STOP_SPEED] if Z[r, TrackI.WALKING] else v > pp[Par.WALK_SPEED]
     if not crossing:
-        F[r, STATE_SINCE] = t
-    elif t - F[r, STATE_SINCE] >= pp[P_HOLD]:
-        Z[r, WALKING] = 1 - Z[r, WALKING]
-        F[r, STATE_SINCE] = t
+        F[r, TrackF.STATE_SINCE] = t
+    elif t - F[r, TrackF.STATE_SINCE] >= pp[Par.STATE_HOLD_S]:
+        Z[r, TrackI.WALKING] = 1 - Z[r, TrackI.WALKING]
+        F[r, TrackF.STATE_SINCE] = t
 
 
 @numba.njit(cache=True, nogil=True)
 def _heading(F, Z, r, pp):  # pragma: no cover - compiled
-    vx, vy = F[r, VX], F[r, VY]
-    known = Z[r, HEADING_KNOWN] != 0
+    vx, vy = F[r, TrackF.VX], F[r, TrackF.VY]
+    known = Z[r, TrackI.HEADING_KNOWN] != 0
     have = False
     meas = 0.0
-    if Z[r, WALKING] and math.hypot(vx, vy) > pp[P_STOP]:
+    if Z[r, TrackI.WALKING] and math.hypot(vx, vy) > pp[Par.STOP_SPEED]:
         meas, have = math.atan2(vy, vx), True
-    elif Z[r, NLEGS] == 2:
-        lx, ly = F[r, LBX] - F[r, LAX], F[r, LBY] - F[r, LAY]
+    elif Z[r, TrackI.NLEGS] == 2:
+        lx, ly = F[r, TrackF.LBX] - F[r, TrackF.LAX], F[r, TrackF.LBY] - F[r, TrackF.LAY]
         if math.hypot(lx, ly) > 0.08 and known:  # a lone leg pair says nothing of front / back
             n1 = math.atan2(lx, -ly)  # one normal of the leg line; the other is n1 + pi
-            if abs(_wrap(n1 - F[r, HEADING])) > math.pi / 2:
+            if abs(_wrap(n1 - F[r, TrackF.HEADING])) > math.pi / 2:
                 n1 = _wrap(n1 + math.pi)
             meas, have = n1, True
     if not have:
         return
     if not known:
-        F[r, HEADING], Z[r, HEADING_KNOWN] = meas, 1
+        F[r, TrackF.HEADING], Z[r, TrackI.HEADING_KNOWN] = meas, 1
     else:
-        a = pp[P_HEADING_SMOOTH] if not Z[r, WALKING] else max(pp[P_HEADING_SMOOTH], 0.5)
-        F[r, HEADING] = _wrap(F[r, HEADING] + a * _wrap(meas - F[r, HEADING]))
+        a = pp[Par.HEADING_SMOOTH] if not Z[r, TrackI.WALKING] else max(pp[Par.HEADING_SMOOTH], 0.5)
+        F[r, TrackF.HEADING] = _wrap(F[r, TrackF.HEADING] + a * _wrap(meas - F[r, TrackF.HEADING]))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -458,14 +574,14 @@ def _births_states_merge(F, Z, W, n, t, D, matches, next_id, pp):  # pragma: no 
     F, Z and W have room for a birth per detection."""
     _hits(F, Z, W, D, matches, t, pp)
     for j in range(D.shape[0]):
-        if D[j, DUSED] != 0.0 or D[j, DSCORE] < pp[P_BIRTH_SCORE]:
+        if D[j, Det.USED] != 0.0 or D[j, Det.SCORE] < pp[Par.BIRTH_MIN_SCORE]:
             continue
         # a lone leg near a track is mostly that person's other leg (or a neighbour's):
         # only a detection with both legs may start a track close to another
-        clear = pp[P_CLEAR] if D[j, DNLEGS] < 2 else pp[P_CLEAR_PAIR]
+        clear = pp[Par.BIRTH_CLEARANCE_M] if D[j, Det.NLEGS] < 2 else pp[Par.BIRTH_CLEARANCE_PAIR_M]
         near = False
         for r in range(n):
-            if math.hypot(F[r, PX] - D[j, DX], F[r, PY] - D[j, DY]) < clear:
+            if math.hypot(F[r, TrackF.PX] - D[j, Det.X], F[r, TrackF.PY] - D[j, Det.Y]) < clear:
                 near = True
                 break
         if near:
@@ -474,78 +590,105 @@ def _births_states_merge(F, Z, W, n, t, D, matches, next_id, pp):  # pragma: no 
         n += 1
         F[r, :] = 0.0
         Z[r, :] = 0
-        F[r, PX], F[r, PY] = D[j, DX], D[j, DY]
-        F[r, PA], F[r, PC] = pp[P_R] * pp[P_R], pp[P_INIT_SPEED] * pp[P_INIT_SPEED]
-        F[r, FIRST_T], F[r, FIRST_X], F[r, FIRST_Y] = t, D[j, DX], D[j, DY]
-        F[r, LAST_T], F[r, LAST_X], F[r, LAST_Y] = t, D[j, DX], D[j, DY]
-        Z[r, NLEGS] = int(D[j, DNLEGS])
-        F[r, LAX], F[r, LAY], F[r, LBX], F[r, LBY] = D[j, DAX], D[j, DAY], D[j, DBX], D[j, DBY]
-        _window_add(F, Z, W, r, t, D[j, DX], D[j, DY], pp[P_WINDOW])
-        F[r, STATE_SINCE] = t
-        F[r, NEAR_SINCE] = np.nan
-        Z[r, SEEN], Z[r, HITS], Z[r, ID] = 1, 1, next_id
+        F[r, TrackF.PX], F[r, TrackF.PY] = D[j, Det.X], D[j, Det.Y]
+        F[r, TrackF.PA], F[r, TrackF.PC] = pp[Par.R_MEAS_M] * pp[Par.R_MEAS_M], pp[Par.INIT_SPEED_STD] * pp[Par.INIT_SPEED_STD]
+        F[r, TrackF.FIRST_T], F[r, TrackF.FIRST_X], F[r, TrackF.FIRST_Y] = t, D[j, Det.X], D[j, Det.Y]
+        F[r, TrackF.LAST_T], F[r, TrackF.LAST_X], F[r, TrackF.LAST_Y] = t, D[j, Det.X], D[j, Det.Y]
+        Z[r, TrackI.NLEGS] = int(D[j, Det.NLEGS])
+        F[r, TrackF.LAX], F[r, TrackF.LAY], F[r, TrackF.LBX], F[r, TrackF.LBY] = D[j, Det.AX], D[j, Det.AY], D[j, Det.BX], D[j, Det.BY]
+        _window_add(F, Z, W, r, t, D[j, Det.X], D[j, Det.Y], pp[Par.SPEED_WINDOW_S])
+        F[r, TrackF.STATE_SINCE] = t
+        F[r, TrackF.NEAR_SINCE] = np.nan
+        Z[r, TrackI.SEEN], Z[r, TrackI.HITS], Z[r, TrackI.ID] = 1, 1, next_id
         next_id += 1
     for r in range(n):
-        Z[r, FRAMES] += 1
-        if Z[r, FRAMES] == 1:
+        Z[r, TrackI.FRAMES] += 1
+        if Z[r, TrackI.FRAMES] == 1:
             continue  # born this frame
-        if Z[r, CONFIRMED]:
+        if Z[r, TrackI.CONFIRMED]:
             _motion_state(F, Z, W, r, t, False, pp)
-        if Z[r, SEEN]:
+        if Z[r, TrackI.SEEN]:
             _heading(F, Z, r, pp)
-        if not Z[r, CONFIRMED] and Z[r, HITS] >= pp[P_CONFIRM_HITS] and t - F[r, FIRST_T] >= pp[P_CONFIRM_AGE]:
-            Z[r, CONFIRMED] = 1
+        if not Z[r, TrackI.CONFIRMED] and Z[r, TrackI.HITS] >= pp[Par.CONFIRM_HITS] and t - F[r, TrackF.FIRST_T] >= pp[Par.CONFIRM_AGE_S]:
+            Z[r, TrackI.CONFIRMED] = 1
             _motion_state(F, Z, W, r, t, True, pp)
-            if not Z[r, HEADING_KNOWN] and math.hypot(F[r, VX], F[r, VY]) > 0.1:
-                F[r, HEADING], Z[r, HEADING_KNOWN] = math.atan2(F[r, VY], F[r, VX]), 1
+            if not Z[r, TrackI.HEADING_KNOWN] and math.hypot(F[r, TrackF.VX], F[r, TrackF.VY]) > 0.1:
+                F[r, TrackF.HEADING], Z[r, TrackI.HEADING_KNOWN] = math.atan2(F[r, TrackF.VY], F[r, TrackF.VX]), 1
     # merge: two confirmed tracks on one person, the older (born first) stays
-    conf = np.flatnonzero(Z[:n, CONFIRMED] != 0)
+    conf = np.flatnonzero(Z[:n, TrackI.CONFIRMED] != 0)
     drop = np.zeros(n, np.bool_)
     # a pair farther apart than both merge distances is not close: no distance needed
-    far2 = (max(pp[P_MERGE], pp[P_MERGE_LEGS]) * (1 + 1e-9)) ** 2
+    far2 = (max(pp[Par.MERGE_M], pp[Par.MERGE_LEGS_M]) * (1 + 1e-9)) ** 2
     for a in range(conf.size):
         ra = conf[a]
-        ax, ay = F[ra, PX], F[ra, PY]
+        ax, ay = F[ra, TrackF.PX], F[ra, TrackF.PY]
         for b in range(a + 1, conf.size):
             rb = conf[b]
-            young = rb if F[rb, FIRST_T] > F[ra, FIRST_T] else ra
-            bx, by = F[rb, PX], F[rb, PY]
+            young = rb if F[rb, TrackF.FIRST_T] > F[ra, TrackF.FIRST_T] else ra
+            bx, by = F[rb, TrackF.PX], F[rb, TrackF.PY]
             if (ax - bx) ** 2 + (ay - by) ** 2 > far2:
-                F[young, NEAR_SINCE] = np.nan
+                F[young, TrackF.NEAR_SINCE] = np.nan
                 continue
             d = math.hypot(ax - bx, ay - by)
             # one person split in two: each track lives on one of his legs
-            one_each = Z[ra, NLEGS] <= 1 and Z[rb, NLEGS] <= 1 and Z[ra, SEEN] != 0 and Z[rb, SEEN] != 0
-            if d < pp[P_MERGE] or (one_each and d < pp[P_MERGE_LEGS]):
-                if math.isnan(F[young, NEAR_SINCE]):
-                    F[young, NEAR_SINCE] = t
-                elif t - F[young, NEAR_SINCE] >= pp[P_MERGE_S]:
+            one_each = Z[ra, TrackI.NLEGS] <= 1 and Z[rb, TrackI.NLEGS] <= 1 and Z[ra, TrackI.SEEN] != 0 and Z[rb, TrackI.SEEN] != 0
+            if d < pp[Par.MERGE_M] or (one_each and d < pp[Par.MERGE_LEGS_M]):
+                if math.isnan(F[young, TrackF.NEAR_SINCE]):
+                    F[young, TrackF.NEAR_SINCE] = t
+                elif t - F[young, TrackF.NEAR_SINCE] >= pp[Par.MERGE_S]:
                     drop[young] = True
-            elif not math.isnan(F[young, NEAR_SINCE]):
-                F[young, NEAR_SINCE] = np.nan
+            elif not math.isnan(F[young, TrackF.NEAR_SINCE]):
+                F[young, TrackF.NEAR_SINCE] = np.nan
     if drop.any():
         n = _compact(F, Z, W, n, ~drop)
-    return n, next_id, np.flatnonzero(Z[:n, SEEN] == 0)
+    return n, next_id, np.flatnonzero(Z[:n, TrackI.SEEN] == 0)
 
 
-# what a track reports (float and integer blocks of _retire's output)
-(O_X, O_Y, O_VX, O_VY, O_HEADING, O_FIRST_X, O_FIRST_Y, O_LAST_X, O_LAST_Y, O_LAX, O_LAY, O_LBX, O_LBY) = range(13)
-NOF = 13
-(O_ID, O_COASTING, O_FRAMES, O_HITS, O_WALKING, O_NLEGS, O_FIRST_NS, O_LAST_NS) = range(8)
-NOZ = 8
+# what a track reports: the float and the integer block of _retire's output
+class OutF(_Columns):
+    X = enum.auto()
+    Y = enum.auto()
+    VX = enum.auto()
+    VY = enum.auto()
+    HEADING = enum.auto()
+    FIRST_X = enum.auto()
+    FIRST_Y = enum.auto()
+    LAST_X = enum.auto()
+    LAST_Y = enum.auto()
+    LAX = enum.auto()
+    LAY = enum.auto()
+    LBX = enum.auto()
+    LBY = enum.auto()
+
+
+class OutI(_Columns):
+    ID = enum.auto()
+    COASTING = enum.auto()
+    FRAMES = enum.auto()
+    HITS = enum.auto()
+    WALKING = enum.auto()
+    NLEGS = enum.auto()
+    FIRST_NS = enum.auto()
+    LAST_NS = enum.auto()
+
+
+NOF, NOZ = len(OutF), len(OutI)
+# Tracker._outs unpacks the rows of the two blocks in this order
+assert [m.name for m in OutF] == "X Y VX VY HEADING FIRST_X FIRST_Y LAST_X LAST_Y LAX LAY LBX LBY".split()
+assert [m.name for m in OutI] == "ID COASTING FRAMES HITS WALKING NLEGS FIRST_NS LAST_NS".split()
 
 
 @numba.njit(cache=True, nogil=True)
 def _report(F, Z, r, fo, zo, q, t0_ns):  # pragma: no cover - compiled
-    fo[q, O_X], fo[q, O_Y], fo[q, O_VX], fo[q, O_VY] = F[r, PX], F[r, PY], F[r, VX], F[r, VY]
-    fo[q, O_HEADING] = F[r, HEADING] if Z[r, HEADING_KNOWN] else math.atan2(F[r, VY], F[r, VX])
-    fo[q, O_FIRST_X], fo[q, O_FIRST_Y] = F[r, FIRST_X], F[r, FIRST_Y]
-    fo[q, O_LAST_X], fo[q, O_LAST_Y] = F[r, LAST_X], F[r, LAST_Y]
+    fo[q, OutF.X], fo[q, OutF.Y], fo[q, OutF.VX], fo[q, OutF.VY] = F[r, TrackF.PX], F[r, TrackF.PY], F[r, TrackF.VX], F[r, TrackF.VY]
+    fo[q, OutF.HEADING] = F[r, TrackF.HEADING] if Z[r, TrackI.HEADING_KNOWN] else math.atan2(F[r, TrackF.VY], F[r, TrackF.VX])
+    fo[q, OutF.FIRST_X], fo[q, OutF.FIRST_Y] = F[r, TrackF.FIRST_X], F[r, TrackF.FIRST_Y]
+    fo[q, OutF.LAST_X], fo[q, OutF.LAST_Y] = F[r, TrackF.LAST_X], F[r, TrackF.LAST_Y]
     # the frames' clock: nanoseconds after the first frame's, as Python's round() would
-    zo[q, O_FIRST_NS], zo[q, O_LAST_NS] = t0_ns + round(F[r, FIRST_T] * 1e9), t0_ns + round(F[r, LAST_T] * 1e9)
-    fo[q, O_LAX], fo[q, O_LAY], fo[q, O_LBX], fo[q, O_LBY] = F[r, LAX], F[r, LAY], F[r, LBX], F[r, LBY]
-    zo[q, O_ID], zo[q, O_COASTING], zo[q, O_FRAMES] = Z[r, ID], 1 - Z[r, SEEN], Z[r, FRAMES]
-    zo[q, O_HITS], zo[q, O_WALKING], zo[q, O_NLEGS] = Z[r, HITS], Z[r, WALKING], Z[r, NLEGS]
+    zo[q, OutI.FIRST_NS], zo[q, OutI.LAST_NS] = t0_ns + round(F[r, TrackF.FIRST_T] * 1e9), t0_ns + round(F[r, TrackF.LAST_T] * 1e9)
+    fo[q, OutF.LAX], fo[q, OutF.LAY], fo[q, OutF.LBX], fo[q, OutF.LBY] = F[r, TrackF.LAX], F[r, TrackF.LAY], F[r, TrackF.LBX], F[r, TrackF.LBY]
+    zo[q, OutI.ID], zo[q, OutI.COASTING], zo[q, OutI.FRAMES] = Z[r, TrackI.ID], 1 - Z[r, TrackI.SEEN], Z[r, TrackI.FRAMES]
+    zo[q, OutI.HITS], zo[q, OutI.WALKING], zo[q, OutI.NLEGS] = Z[r, TrackI.HITS], Z[r, TrackI.WALKING], Z[r, TrackI.NLEGS]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -554,17 +697,17 @@ def _retire(F, Z, W, n, t, dt, unseen, vis, t0_ns, pp):  # pragma: no cover - co
     how many of their rows are reported tracks (the rest ended now), tracks left)."""
     for q in range(unseen.size):
         if vis[q]:
-            F[unseen[q], ABSENT] += dt
+            F[unseen[q], TrackF.ABSENT] += dt
     gone = np.zeros(n, np.bool_)
     report = np.zeros(n, np.bool_)
     nrep = nend = 0
     for r in range(n):
-        limit = pp[P_DELETE] if Z[r, CONFIRMED] else pp[P_TENTATIVE]
-        unseen_s = t - F[r, LAST_T]
-        if unseen_s > limit or F[r, ABSENT] > pp[P_ABSENT_DELETE]:
+        limit = pp[Par.DELETE_UNSEEN_S] if Z[r, TrackI.CONFIRMED] else pp[Par.TENTATIVE_UNSEEN_S]
+        unseen_s = t - F[r, TrackF.LAST_T]
+        if unseen_s > limit or F[r, TrackF.ABSENT] > pp[Par.ABSENT_DELETE_S]:
             gone[r] = True
-            nend += Z[r, CONFIRMED] != 0
-        elif Z[r, CONFIRMED] and unseen_s <= pp[P_REPORT] and F[r, ABSENT] <= pp[P_ABSENT_REPORT]:
+            nend += Z[r, TrackI.CONFIRMED] != 0
+        elif Z[r, TrackI.CONFIRMED] and unseen_s <= pp[Par.REPORT_UNSEEN_S] and F[r, TrackF.ABSENT] <= pp[Par.ABSENT_REPORT_S]:
             report[r] = True
             nrep += 1
     fo, zo = np.empty((nrep + nend, NOF)), np.empty((nrep + nend, NOZ), np.int64)
@@ -573,7 +716,7 @@ def _retire(F, Z, W, n, t, dt, unseen, vis, t0_ns, pp):  # pragma: no cover - co
         if report[r]:
             _report(F, Z, r, fo, zo, a, t0_ns)
             a += 1
-        elif gone[r] and Z[r, CONFIRMED]:
+        elif gone[r] and Z[r, TrackI.CONFIRMED]:
             _report(F, Z, r, fo, zo, b, t0_ns)
             b += 1
     if gone.any():
@@ -603,9 +746,9 @@ class Tracker:
         self.p = params or TrackerParams()
         self.cp = cluster or ClusterParams()
         self._pp = _param_vector(self.p, self.cp)
-        self._F = np.zeros((16, NF))
-        self._Z = np.zeros((16, NI), dtype=np.int64)
-        self._W = np.zeros((16, WINDOW_CAP, 3))
+        self._F = np.zeros((16, len(TrackF)))
+        self._Z = np.zeros((16, len(TrackI)), dtype=np.int64)
+        self._W = np.zeros((16, WINDOW_CAP, len(Win)))
         self.n = 0  # tracks: rows 0..n-1, in order of birth
         self.next_id = 1
         self.t: float | None = None
@@ -626,15 +769,6 @@ class Tracker:
                 grown = np.zeros((cap, *a.shape[1:]), dtype=a.dtype)
                 grown[:self.n] = a[:self.n]
                 setattr(self, name, grown)
-
-    def _assign(self, rows: Sequence[int], people: Sequence[Person], gates: Sequence[float],
-                prior_bonus: bool = False) -> list[tuple[int, int]]:
-        """The (track row, detection) pairs a stage of `step` matches: tracks (rows of the
-        state, e.g. in order of birth) to people inside each track's gate."""
-        D = detections_array(people)
-        pairs, competing, n, m = _gated_pairs(self._F, self._Z, np.asarray(rows, np.int64),
-                                              np.asarray(gates, np.float64), D, np.arange(len(D)), prior_bonus)
-        return [(int(r), int(j)) for r, j, *_ in assign(pairs, competing, (n, m), self._lsa).tolist()]
 
     def step(self, t_ns: int, people: Sequence[Person],
              visible: Callable[[np.ndarray], np.ndarray] | None = None) -> tuple[list[TrackOut], list[TrackOut]]:
@@ -659,27 +793,30 @@ class Tracker:
         pairs, competing, nr, nc = _stage2(F, Z, W, self.n, t, D, assign(pairs, competing, (nr, nc), lsa), p)
         self.n, self.next_id, unseen = _births_states_merge(F, Z, W, self.n, t, D,
                                                             assign(pairs, competing, (nr, nc), lsa), self.next_id, p)
-        vis = visible(F[unseen, :2]) if visible is not None and unseen.size else np.zeros(unseen.size, np.bool_)
-        fo, zo, nrep, self.n = _retire(F, Z, W, self.n, t, dt, unseen, np.asarray(vis, dtype=np.bool_), self.t0_ns, p)
+        vis = visible(F[unseen, TrackF.PX:TrackF.PY + 1]) if visible is not None and unseen.size else np.zeros(unseen.size, np.bool_)
+        fo, zo, nrep, self.n = _retire(F, Z, W, self.n, t, dt, unseen, np.ascontiguousarray(vis, dtype=np.bool_), self.t0_ns, p)
         outs = self._outs(fo, zo)
         return outs[:nrep], outs[nrep:]
 
     @staticmethod
     def _outs(fo: np.ndarray, zo: np.ndarray) -> list[TrackOut]:
+        # a row of each block unpacked in the order of OutF and OutI (checked where they are
+        # declared): unpacking reads a row faster than indexing it with enum members
         return [
-            TrackOut(i[O_ID], f[O_X], f[O_Y], f[O_VX], f[O_VY], f[O_HEADING], "walk" if i[O_WALKING] else "stop",
-                     i[O_COASTING] != 0, i[O_FRAMES], i[O_HITS], [(f[O_LAX], f[O_LAY]), (f[O_LBX], f[O_LBY])][:i[O_NLEGS]],
-                     i[O_FIRST_NS], f[O_FIRST_X], f[O_FIRST_Y], i[O_LAST_NS], f[O_LAST_X], f[O_LAST_Y])
-            for f, i in zip(fo.tolist(), zo.tolist(), strict=True)
+            TrackOut(tid, x, y, vx, vy, heading, "walk" if walking else "stop", coasting != 0, frames, hits,
+                     [(lax, lay), (lbx, lby)][:nlegs], first_ns, first_x, first_y, last_ns, last_x, last_y)
+            for (x, y, vx, vy, heading, first_x, first_y, last_x, last_y, lax, lay, lbx, lby),
+                (tid, coasting, frames, hits, walking, nlegs, first_ns, last_ns)
+            in zip(fo.tolist(), zo.tolist(), strict=True)
         ]
 
     def positions(self) -> np.ndarray:
         """(N, 2) predicted positions of the tracks, in order of birth."""
-        return self._F[:self.n, :2].copy()
+        return self._F[:self.n, TrackF.PX:TrackF.PY + 1].copy()
 
     def flush(self) -> list[TrackOut]:
         """End of input: every confirmed track ends (as deleted now)."""
-        rows = np.flatnonzero(self._Z[:self.n, CONFIRMED] != 0)
+        rows = np.flatnonzero(self._Z[:self.n, TrackI.CONFIRMED] != 0)
         fo, zo = np.empty((rows.size, NOF)), np.empty((rows.size, NOZ), np.int64)
         for q, r in enumerate(rows.tolist()):
             _report(self._F, self._Z, r, fo, zo, q, self.t0_ns or 0)
@@ -698,5 +835,8 @@ def warm_up() -> None:
     for k in range(12):
         x = 0.6 - 0.04 * k
         tr.step(k * 40_000_000, [Person(-x, 0.0, 1.0, [(-x, 0.1), (-x, -0.1)]), Person(x, 0.0, 1.0, [(x, 0.1)])])
-    tr._assign([0, 1], [Person(0.0, 0.0, 1.0, []), Person(0.1, 0.0, 1.0, [])], [1.0, 1.0])
+    # the solver's kernels (_cost_matrix, _chosen): two tracks' gates holding both detections
+    D = detections_array([Person(0.0, 0.0, 1.0, []), Person(0.1, 0.0, 1.0, [])])
+    pairs, competing, nr, nc = _gated_pairs(tr._F, tr._Z, np.arange(2), np.ones(2), D, np.arange(len(D)), False)
+    assign(pairs, competing, (nr, nc), tr._lsa)
     tr.flush()

@@ -20,9 +20,9 @@ from .transport import Transport, TransportError
 class DeviceScan:
     """One scan as a driver decoded it, before the clock mapping."""
 
-    host_ns: int  # host time the telegram's last bytes arrived
+    host_mono_ns: int  # host monotonic clock (time.monotonic_ns) when the telegram's last bytes arrived
     device_ns: int  # device time of the scan, ns, raw (wraps at modulus_ns)
-    sync_device_ns: int  # device time closest to the transmission (paired with host_ns)
+    sync_device_ns: int  # device time closest to the transmission (paired with host_mono_ns)
     modulus_ns: int
     angle_min: float  # rad, sensor frame
     angle_increment: float
@@ -152,12 +152,12 @@ class Client:
         """Next chunk; StallError if the deadline (monotonic) passes first."""
         timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
         try:
-            data, host_ns = await asyncio.wait_for(transport.read(), timeout)
+            data, host_mono_ns = await asyncio.wait_for(transport.read(), timeout)
         except TimeoutError:
             raise StallError(f"{transport.name}: no data for {timeout:.1f} s") from None
         if not data:
             raise TransportError(f"{transport.name}: connection closed by the device")
-        return data, host_ns
+        return data, host_mono_ns
 
     def _stream_deadline(self) -> float:
         # A device may take seconds to spin up after "start measuring": the first scan

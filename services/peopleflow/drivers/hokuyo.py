@@ -114,15 +114,15 @@ class HokuyoClient(Client):
         angle_min = p.angle(req.start + (c - 1) / 2.0)
         angle_inc = p.angle(c) - p.angle(0)
         prefix = req.prefix
-        host_ns = time.time_ns()
+        host_mono_ns = time.monotonic_ns()
         while True:
             for lines in self._framer.blocks():
-                self._scan_block(lines, prefix, req, angle_min, angle_inc, host_ns)
-            data, host_ns = await self._read(t, self._stream_deadline())
+                self._scan_block(lines, prefix, req, angle_min, angle_inc, host_mono_ns)
+            data, host_mono_ns = await self._read(t, self._stream_deadline())
             self._framer.feed(data)
 
     def _scan_block(self, lines: list[bytes], prefix: str, req: scip.ScanRequest, angle_min: float,
-                    angle_inc: float, host_ns: int) -> None:
+                    angle_inc: float, host_mono_ns: int) -> None:
         idx = _find_echo(lines, prefix, command=False)
         if idx is None:
             self.stats.garbage_bytes += sum(len(x) + 1 for x in lines) + 1
@@ -154,7 +154,7 @@ class HokuyoClient(Client):
             self._set_status("ok")
         p = self.params
         self._emit(DeviceScan(
-            host_ns=host_ns,
+            host_mono_ns=host_mono_ns,
             device_ns=s.timestamp_ms * MS,
             sync_device_ns=s.timestamp_ms * MS,
             modulus_ns=MODULUS_NS,

@@ -55,7 +55,7 @@ class SickClient(Client):
         self._seen_damaged = self._framer.damaged
         self._seen_garbage = self._framer.garbage_bytes
 
-    def _handle(self, payload: bytes, host_ns: int) -> cola.Reply | None:
+    def _handle(self, payload: bytes, host_mono_ns: int) -> cola.Reply | None:
         """A scan is decoded and emitted; anything else is returned as a Reply."""
         if cola.is_scandata(payload):
             try:
@@ -64,11 +64,11 @@ class SickClient(Client):
                 self.stats.damaged += 1
                 self._on_event("damaged", str(e))
                 return None
-            self._emit(self._to_scan(t, host_ns))
+            self._emit(self._to_scan(t, host_mono_ns))
             return None
         return cola.parse_reply(payload, self.binary)
 
-    def _to_scan(self, t: cola.ScanTelegram, host_ns: int) -> DeviceScan:
+    def _to_scan(self, t: cola.ScanTelegram, host_mono_ns: int) -> DeviceScan:
         d = t.dist1
         rssi = t.intensities() if self.options.intensities or t.rssi1 is not None else None
         status = t.status_text
@@ -79,7 +79,7 @@ class SickClient(Client):
         if freq > 0:
             self.expected_period_s = 1.0 / freq
         return DeviceScan(
-            host_ns=host_ns,
+            host_mono_ns=host_mono_ns,
             device_ns=t.time_since_startup_us * US,
             sync_device_ns=t.time_of_transmission_us * US,
             modulus_ns=MODULUS_NS,
@@ -99,11 +99,11 @@ class SickClient(Client):
         await self._send(t, method, name, args)
         want = REPLY[method]
         deadline = time.monotonic() + self.options.command_timeout_s
-        host_ns = time.time_ns()
+        host_mono_ns = time.monotonic_ns()
         while True:
             # Frames already buffered first: a reply and scans can share one chunk.
             for payload in self._framer.frames():
-                r = self._handle(payload, host_ns)
+                r = self._handle(payload, host_mono_ns)
                 if r is None:
                     continue
                 if r.name == name and r.method == want:
@@ -115,7 +115,7 @@ class SickClient(Client):
                         return None
                     raise ProtocolError(f"{method} {name}: device error {r.text()!r}")
             self._sync_counters()
-            data, host_ns = await self._read(t, deadline)
+            data, host_mono_ns = await self._read(t, deadline)
             self._framer.feed(data)
 
     # -- session --------------------------------------------------------------
@@ -160,14 +160,14 @@ class SickClient(Client):
         self._stream_start = time.monotonic()
         self._on_event("streaming", t.name)
 
-        host_ns = time.time_ns()
+        host_mono_ns = time.monotonic_ns()
         while True:
             for payload in self._framer.frames():
-                r = self._handle(payload, host_ns)
+                r = self._handle(payload, host_mono_ns)
                 if r is not None and r.method == "sFA":
                     self._on_event("error", f"device error {r.text()!r}")
             self._sync_counters()
-            data, host_ns = await self._read(t, self._stream_deadline())
+            data, host_mono_ns = await self._read(t, self._stream_deadline())
             self._framer.feed(data)
 
     async def _goodbye(self, t: Transport) -> None:

@@ -32,6 +32,7 @@ import numpy as np
 
 from ..algorithms.background import BackgroundModel
 from ..config import SiteError
+from ..messages import MessageError
 
 
 class CalibrationFileError(SiteError):
@@ -79,18 +80,46 @@ def parse_calibration(doc: Any, where: str = "<calibration>") -> Calibration:
         raise fail("missing \"sensors\" object")
     if ref not in sensors:
         raise fail(f"reference sensor {ref!r} is not in \"sensors\"")
-    out: dict[str, SensorCalibration] = {}
-    for sid, s in sensors.items():
-        if not isinstance(s, dict):
-            raise fail(f"sensor {sid!r}: not an object")
-        vals = []
-        for k in REQUIRED:
-            v = s.get(k)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(float(v)):
-                raise fail(f"sensor {sid!r}: {k} must be a finite number")
-            vals.append(float(v))
-        out[sid] = SensorCalibration(*vals, extra={k: v for k, v in s.items() if k not in REQUIRED})
+    try:
+        out = {sid: _parse_sensor(sid, s) for sid, s in sensors.items()}
+    except ValueError as e:
+        raise fail(str(e)) from None
     return Calibration(ref, out, {k: v for k, v in doc.items() if k not in ("reference", "sensors")})
+
+
+def _parse_sensor(sid: Any, s: Any) -> SensorCalibration:
+    """One sensor's entry of a calibration file or message; ValueError says what is wrong."""
+    if not isinstance(sid, str):
+        raise ValueError(f"sensor id {sid!r} is not a string")
+    if not isinstance(s, dict):
+        raise ValueError(f"sensor {sid!r}: not an object")
+    vals = []
+    for k in REQUIRED:
+        v = s.get(k)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(float(v)):
+            raise ValueError(f"sensor {sid!r}: {k} must be a finite number, got {v!r}")
+        vals.append(float(v))
+    return SensorCalibration(*vals, extra={k: v for k, v in s.items() if k not in REQUIRED})
+
+
+def sensors_of_message(msg: Any) -> dict[str, SensorCalibration]:
+    """Each sensor's pose and clock offset from a `calibration` bus message (time-sync's),
+    checked as the file's are. Raises MessageError, one line, for a message that does not
+    fit: its consumer reports it and keeps what it has (time-sync repeats its message every
+    second, so an exception there would crash-loop the consumer)."""
+    if not isinstance(msg, dict) or msg.get("kind") != "calibration":
+        raise MessageError(f"not a calibration message: {type(msg).__name__} of kind {_kind(msg)!r}")
+    sensors = msg.get("sensors")
+    if not isinstance(sensors, dict):
+        raise MessageError(f"calibration message: \"sensors\" must map sensor ids to poses, got {sensors!r:.60}")
+    try:
+        return {sid: _parse_sensor(sid, s) for sid, s in sensors.items()}
+    except ValueError as e:
+        raise MessageError(f"calibration message: {e}") from None
+
+
+def _kind(msg: Any) -> Any:
+    return msg.get("kind") if isinstance(msg, dict) else None
 
 
 def read_calibration(path: str | Path) -> Calibration:
@@ -211,3 +240,23 @@ def load_backgrounds(calibration_path: str | Path, sensor_ids: Iterable[str],
             except CalibrationFileError as e:
                 report(str(e))
     return models
+
+
+def site_calibration(site: Any, report: Callable[[str], None]) -> tuple[dict[str, Any], dict[str, BackgroundModel]]:
+    """What the fusion stage starts from: each sensor's calibration (pose, clock offset) from
+    the site's calibration file and the background models saved beside it. Without a file,
+    nothing (the site file's poses, offsets 0); a damaged file is reported, not fatal."""
+    from ..algorithms.pipeline import SensorCal
+
+    path = site.calibration_file
+    if path is None or not Path(path).exists():
+        return {}, {}
+    cal: dict[str, Any] = {}
+    try:
+        for sid, s in read_calibration(path).sensors.items():
+            cal[sid] = SensorCal(s.x, s.y, s.yaw, s.time_offset_ms)
+    except CalibrationFileError as e:
+        report(f"{e}; using the site file's poses")
+    backgrounds = load_backgrounds(path, [s.id for s in site.sensors], lambda line: report(
+        f"{line}; learning that sensor's background from its first scans"))
+    return cal, backgrounds

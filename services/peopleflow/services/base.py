@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import graph, messages
-from ..bus import Bus, Publisher
+from ..bus import Bus, Publisher, Subscription
 from ..config import Site
 from ..errors import UserError
 
@@ -86,9 +86,9 @@ class ServiceContext:
 
     def publish_status(self) -> None:
         self.counters["cpu_s"] = round(time.process_time(), 3)
-        missed = self.bus.missed()
-        if missed:
-            self.counters["missed"] = missed
+        for name, n in (("missed", self.bus.missed()), ("dropped", self.bus.dropped())):
+            if n:
+                self.counters[name] = n
         msg = messages.make(
             "status", self.name, self._status_seq, time.time_ns(),
             service=self.name, state=self.state, message=self.message,
@@ -99,6 +99,14 @@ class ServiceContext:
             self._status_pub.put(msg)
         except Exception:  # status is best effort; never kill a service over it
             pass
+
+    def subscribe_input(self, key: str) -> Subscription:
+        """Subscribe to an input stream of this stage. Live, its backlog is bounded to `[bus]
+        live_backlog` samples, the oldest dropped (`dropped` in the status): a stage that falls
+        behind catches up with fresh data instead of lagging ever more. Under --fast it is
+        unbounded: flow control bounds it already, and nothing may be lost."""
+        bound = None if self.options.fast else self.site.bus.live_backlog
+        return self.bus.subscribe(key, max_pending=bound)
 
     # --- flow control (only --fast replays wait on it; acks are cheap and always sent) ---
 
@@ -285,15 +293,20 @@ async def until_stopped(ctx: ServiceContext, *aws: Awaitable[Any]) -> None:
 
 async def await_consumers(ctx: ServiceContext, stream: str) -> None:
     """Before a stage publishes `stream`: with --fast nothing may go out before its consumers
-    listen (the flow gate counts on their acks); live, frames flow from the first one and a
+    listen (the flow gate counts on their acks), however long they take; live, frames flow from the first one and a
     missing consumer is only reported (waiting held the first ~0.5 s of frames back)."""
     names = graph.consumers(ctx.site, stream, ctx.options.graph)
-    up = ctx.bus.wait_for_services(names, 60.0)
     if ctx.options.fast:
-        missing = await up
+        # However long a consumer takes to start (numba compiling its kernels on a new
+        # machine), what goes out before it listens is lost to it: wait, say so once; the
+        # supervisor ends the run if the consumer never comes.
+        missing = await ctx.bus.wait_for_services(names, 60.0)
         if missing:
-            ctx.report(f"{ctx.name}: consumers not up after 60 s: {', '.join(sorted(missing))}; publishing anyway")
+            ctx.report(f"{ctx.name}: consumers not up after 60 s: {', '.join(sorted(missing))}; still waiting")
+            while missing and not ctx.stopping.is_set():
+                missing = await ctx.bus.wait_for_services(missing, 5.0)
         return
+    up = ctx.bus.wait_for_services(names, 60.0)
     waiter = asyncio.ensure_future(up)
     waiter.add_done_callback(lambda f: f.cancelled() or not f.result() or ctx.report(
         f"{ctx.name}: consumers not up after 60 s: {', '.join(sorted(f.result()))}"))
@@ -305,51 +318,54 @@ class OneInputStage:
     Subscribes at once (create it before `ctx.announce()`, so nothing sent after the
     announcement is missed). `run(handle, decode)` decodes each message and gives it to `handle`,
     which publishes what it makes; then the message is acknowledged. A message that does
-    not decode or whose fields are wrong is counted as bad and reported, never fatal; an
-    exception of `handle` ends the service.
+    not decode or whose fields are wrong is counted as bad, reported and acknowledged,
+    never fatal; an exception of `handle` ends the service.
     `run` returns True once `upstream`'s end marker for `input_stream` has come and
     everything before it is handled (the caller then flushes, publishes its own end and
-    drains), False when the service was asked to stop.
+    drains), False when the service was asked to stop. Live, the input is bounded
+    (ServiceContext.subscribe_input).
     """
 
     def __init__(self, ctx: ServiceContext, input_key: str, input_stream: str, upstream: str):
         self.ctx, self.input_stream = ctx, input_stream
-        self.sub = ctx.bus.subscribe(input_key)
+        self.sub = ctx.subscribe_input(input_key)
         self.end_sub = ctx.bus.subscribe(ctx.keys.end(upstream))
 
     async def run(self, handle: Callable[[Any], Awaitable[None]], decode: Callable[[bytes], Any]) -> bool:
         """decode: payload -> message with a `seq` (messages.typed_decoder of what the stage
         reads); it raises messages.MessageError for a payload that does not fit."""
         ctx = self.ctx
-        last_in = -1
+        at = -1  # seq of the latest input handled, or acknowledged as bad
         end_at: int | None = None
         done = asyncio.Event()
+
+        def acknowledge(seq: int) -> None:
+            nonlocal at
+            at = seq
+            ctx.consumed(self.input_stream, seq)
+            if end_at is not None and at >= end_at:
+                done.set()
 
         async def read_end() -> None:
             nonlocal end_at
             async for _key, msg in self.end_sub.messages():
                 if msg.get("stream") == self.input_stream:
                     end_at = int(msg["last_seq"])
-                    if last_in >= end_at:
+                    if at >= end_at:
                         done.set()
 
         async def read_input() -> None:
-            nonlocal last_in
             async for batch in self.sub.batches():
                 for key, payload in batch:
                     try:
                         msg = decode(payload)
                     except messages.MessageError as e:
-                        ctx.count("bad")
-                        ctx.report(f"{ctx.name}: bad message on {key}: {e}")
+                        acknowledge(self._bad(key, payload, e, at))
                         continue
                     # The handler's own exception is a bug, not bad input: it ends the service
                     # (the supervisor restarts it) rather than leave its state half applied.
                     await handle(msg)
-                    last_in = msg.seq
-                    ctx.consumed(self.input_stream, last_in)
-                    if end_at is not None and last_in >= end_at:
-                        done.set()
+                    acknowledge(msg.seq)
 
         reader, ender = asyncio.ensure_future(read_input()), asyncio.ensure_future(read_end())
         stopper, finisher = asyncio.ensure_future(ctx.stopping.wait()), asyncio.ensure_future(done.wait())
@@ -362,3 +378,20 @@ class OneInputStage:
                 t.cancel()
         ctx.flush_acks()
         return done.is_set()
+
+    def _bad(self, key: str, payload: bytes, error: Exception, at: int) -> int:
+        """Count and report a bad message; return the seq it stands for, to acknowledge: its
+        own when the envelope can still be read, else the one after the latest (a stream
+        arrives in order). Its producer drains on that ack and the end marker may name it:
+        left unacknowledged, a --fast run would never end."""
+        ctx = self.ctx
+        ctx.count("bad")
+        seq = messages.envelope_seq(payload)
+        if seq is None:
+            ctx.count("bad_no_seq")
+            seq = at + 1
+            error_text = f"{error} (no seq: taken as {seq})"
+        else:
+            error_text = f"{error} (seq {seq})"
+        ctx.report(f"{ctx.name}: bad message on {key}: {error_text}")
+        return seq

@@ -2,8 +2,9 @@
 
 `peopleflow service <sensor-id> --site SITE` calls `main(ctx, sensor)` for a sensor
 whose source is tcp://HOST:PORT or serial://DEVICE. Each decoded scan is stamped
-with the device time mapped onto the host clock (ClockSync: minimum-delay fit,
-strictly increasing across wrap-arounds, device resets and reconnections) and
+with the device time mapped onto the host clock (ClockSync: minimum-delay fit against
+the monotonic clock, put on the wall clock by an anchor; strictly increasing across
+wrap-arounds, device resets, reconnections and steps of the wall clock) and
 published best-effort (low latency) on `pf/<site>/sensor/<id>/scan`. `seq` grows by
 one per published scan and is never reset. Counters (scans, damaged, reconnects,
 offset_ms, drift_ppm, jitter_ms, device status, ...) go out in the service status.
@@ -23,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 from .. import graph, messages
@@ -39,26 +41,51 @@ from .base import ServiceContext
 COUNTER_PERIOD_S = 0.5
 
 
+# wall - monotonic moving by more than this (plus NTP's largest slew over the time between two
+# scans) is a step of the wall clock (NTP at boot, an operator), not the clock being slewed
+WALL_STEP_NS = 1_000_000_000
+MAX_SLEW = 1e-3
+# After a step back the stamps run ahead of the wall clock (they may not go back); they catch
+# up at ntpd's largest slew, so scan intervals shrink by at most 0.05 % meanwhile.
+CATCH_UP = 500e-6
+
+
+def wall_minus_mono() -> int:
+    """The host's wall clock minus its monotonic clock, now (ns)."""
+    return time.time_ns() - time.monotonic_ns()
+
+
 class Stamper:
     """Unwrap the device counter, keep the clock fit per device epoch, stamp strictly increasing.
 
-    The fit runs against the host's monotonic clock, and the result is moved onto the
-    wall clock (epoch ns) with the wall - monotonic difference of the moment: a step of
-    the wall clock (NTP at boot, an operator) then shows at once instead of skewing the
-    fit for a whole window. Stamps stay strictly increasing on the wall clock.
+    Receive times are on the host's monotonic clock and the fit runs against it; the
+    result goes onto the wall clock (epoch ns) with an anchor, wall - monotonic of the
+    moment (`wall_minus_mono`, injectable). A step of the wall clock is a new clock epoch,
+    reported once: a step forward is followed at once; a step back cannot be (stamps
+    must keep increasing), so the stamps carry on at the monotonic clock's pace, ahead
+    of the wall clock by the step, and catch up at CATCH_UP (or at the next step forward).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, wall_minus_mono: Callable[[], int] = wall_minus_mono,
+                 report: Callable[[str], None] | None = None) -> None:
         self.sync = ClockSync()
         self.unwrapper: Unwrapper | None = None
-        self.epochs = 0
+        self.epochs = 0  # of the device clock
+        self.wall_steps = 0  # of the host's wall clock
+        self._wall_minus_mono = wall_minus_mono
+        self._report = report or (lambda line: None)
+        self._seen: tuple[int, int] | None = None  # (wall - monotonic, monotonic) at the last scan
+        self._lead = 0.0  # ns the stamps are ahead of the wall clock, after a step back
         self._last: int | None = None
 
-    def stamp(self, s: DeviceScan, wall_minus_mono: int | None = None) -> tuple[int, int]:
+    @property
+    def lead_ms(self) -> float:
+        return self._lead / 1e6
+
+    def stamp(self, s: DeviceScan) -> tuple[int, int]:
         """(stamp_ns on the host wall clock, continuous device time of the scan in ns)."""
-        if wall_minus_mono is None:
-            wall_minus_mono = time.time_ns() - time.monotonic_ns()
-        host_mono = s.host_ns - wall_minus_mono
+        host_mono = s.host_mono_ns
+        anchor = self._anchor(host_mono)
         if self.unwrapper is None or self.unwrapper.modulus != s.modulus_ns:
             self.unwrapper = Unwrapper(s.modulus_ns)
         sync_dev, new_epoch = self.unwrapper.unwrap(s.sync_device_ns, host_mono)
@@ -67,11 +94,36 @@ class Stamper:
             self.sync.reset()
             self.epochs += 1
         dev = self.unwrapper.follow(s.device_ns)
-        t = self.sync.stamp(dev, host_mono, sync_device_ns=sync_dev) + wall_minus_mono
+        t = self.sync.stamp(dev, host_mono, sync_device_ns=sync_dev) + anchor
         if self._last is not None and t <= self._last:
             t = self._last + 1
         self._last = t
         return t, dev
+
+    def _anchor(self, host_mono: int) -> int:
+        """wall - monotonic for this scan's stamp: the wall clock's, plus the lead left by a step back."""
+        now = self._wall_minus_mono()
+        if self._seen is not None:
+            seen, seen_mono = self._seen
+            elapsed = max(0, host_mono - seen_mono)
+            jump = now - seen
+            if abs(jump) > WALL_STEP_NS + MAX_SLEW * elapsed:
+                self._wall_step(jump)
+            else:
+                self._lead = max(0.0, self._lead - CATCH_UP * elapsed)
+        self._seen = (now, host_mono)
+        return now + round(self._lead)
+
+    def _wall_step(self, jump: int) -> None:
+        self.wall_steps += 1
+        # forward: the lead (if any) is paid back first; back: the stamps keep their pace
+        self._lead = max(0.0, self._lead - jump)
+        way = "back" if jump < 0 else "forward"
+        if self._lead > 0:
+            then = f"scan stamps carry on {self._lead / 1e9:.3f} s ahead of it and catch up at {CATCH_UP:.2%}"
+        else:
+            then = "scan stamps follow it"
+        self._report(f"the host's wall clock stepped {way} by {abs(jump) / 1e9:.3f} s: {then}")
 
 
 def make_client(sensor: Sensor, options: DriverOptions, on_scan, on_event) -> Client:
@@ -94,7 +146,7 @@ def make_client(sensor: Sensor, options: DriverOptions, on_scan, on_event) -> Cl
 
 
 async def main(ctx: ServiceContext, sensor: Sensor) -> int:
-    stamper = Stamper()
+    stamper = Stamper(report=lambda line: ctx.report(f"{sensor.id}: {line}"))
     state: dict[str, Any] = {"seq": 0, "last_counters": 0.0}
     client: Client
 
@@ -108,7 +160,8 @@ async def main(ctx: ServiceContext, sensor: Sensor) -> int:
         c.update(scans=state["seq"], decoded=st.scans, damaged=st.damaged, garbage_bytes=st.garbage_bytes,
                  connects=st.connects, reconnects=st.reconnects, disconnects=st.disconnects, stalls=st.stalls,
                  connected=st.connected, device=st.device, device_status=st.device_status,
-                 last_error=st.last_error, device_epochs=stamper.epochs, protocol=client.protocol)
+                 last_error=st.last_error, device_epochs=stamper.epochs, protocol=client.protocol,
+                 wall_clock_steps=stamper.wall_steps, wall_lead_ms=round(stamper.lead_ms, 3))
         for key, value in (("offset_ms", stamper.sync.offset_ms), ("drift_ppm", stamper.sync.drift_ppm),
                            ("jitter_ms", stamper.sync.jitter_ms)):
             if not math.isnan(value):

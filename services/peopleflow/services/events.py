@@ -9,90 +9,38 @@ finite input are published when tracking's end marker arrives (their last detect
 
 from __future__ import annotations
 
-from typing import Any
-
-import msgspec
-
 from .. import graph, messages
-from ..algorithms.events import Event, EventDetector, EventParams
+from ..algorithms.events import EventParams
 from ..algorithms.params import from_dict
+from ..stages import EventsStage, TracksFrame, decode_tracks
 from .base import OneInputStage, ServiceContext, await_consumers
-
-
-class TrackRow(msgspec.Struct):
-    """What events need of one track of a `tracks` message (schemas/tracks.json); the
-    first / last detection default to the frame's own position and time."""
-
-    id: int
-    x: float
-    y: float
-    heading: float
-    state: str
-    first_ns: int | None = None
-    first_x: float | None = None
-    first_y: float | None = None
-    last_ns: int | None = None
-    last_x: float | None = None
-    last_y: float | None = None
-
-
-class TracksFrame(msgspec.Struct):
-    seq: int
-    stamp_ns: int
-    tracks: list[TrackRow]
-    frame: int = 0
-    ended: list[int] = []
-
-
-# Decoded straight into the fields above (the rest of a tracks message is skipped unread):
-# a third of the cost of a dict of every field and copying what is needed out of it.
-_decode = messages.typed_decoder(TracksFrame)
-
-
-def decode_tracks(payload: bytes) -> TracksFrame:
-    msg = _decode(payload)
-    for t in msg.tracks:
-        if None in (t.first_ns, t.first_x, t.first_y, t.last_ns, t.last_x, t.last_y):
-            # without its first / last detection a track stands for them itself, at this frame
-            t.first_ns, t.last_ns = (msg.stamp_ns if v is None else v for v in (t.first_ns, t.last_ns))
-            t.first_x, t.last_x = (t.x if v is None else v for v in (t.first_x, t.last_x))
-            t.first_y, t.last_y = (t.y if v is None else v for v in (t.first_y, t.last_y))
-    return msg
-
-
-def event_message(seq: int, e: Event) -> dict[str, Any]:
-    return messages.make("event", "events", seq, e.t_ns, track_id=e.track_id, event=e.event, x=float(e.x),
-                         y=float(e.y), angle=float(e.angle), portal=e.portal, frame=int(e.frame))
 
 
 async def main(ctx: ServiceContext) -> int:
     # the events table only: importing the whole pipeline (scipy) would cost every run its start-up time
-    det = EventDetector(ctx.site.portals, from_dict(EventParams, ctx.site.params("events")))
+    stage = EventsStage(ctx.site.portals, from_dict(EventParams, ctx.site.params("events")))
     pubs = {k: ctx.bus.publisher(ctx.keys.events(k), reliable=True, check=False) for k in ("enter", "exit", "walk", "stop")}
     gate = ctx.gate(graph.EVENTS)
-    seq = 0
     ctx.counters.update(events=0, bad=0)
 
-    async def publish(events: list[Event]) -> None:
-        nonlocal seq
-        for e in events:
-            await gate.room(seq)
-            pubs[e.event].put_bytes(messages.encode(event_message(seq, e), check=False))
-            seq += 1
-        ctx.counters["events"] = seq
+    async def publish(events: list[dict]) -> None:
+        for em in events:
+            await gate.room(em["seq"])
+            pubs[em["event"]].put_bytes(messages.encode(em, check=False))
+        ctx.counters["events"] = stage.seq
 
     async def handle(msg: TracksFrame) -> None:
-        events = det.frame(msg.stamp_ns, msg.tracks, msg.ended, msg.frame)
+        events = stage.on_tracks(msg)
         if events:
             await publish(events)
 
-    stage = OneInputStage(ctx, ctx.keys.tracks, graph.TRACKS, "tracking")
+    inputs = OneInputStage(ctx, ctx.keys.tracks, graph.TRACKS, "tracking")
     ctx.announce()
     await await_consumers(ctx, graph.EVENTS)
-    if not await stage.run(handle, decode_tracks):
+    if not await inputs.run(handle, decode_tracks):
         return 0
-    await publish(det.flush())
-    ctx.end(graph.EVENTS, seq - 1)
+    await publish(stage.flush())
+    ctx.end(graph.EVENTS, stage.seq - 1)
     ctx.set_state("draining")
-    await gate.drained(seq - 1)
+    await gate.drained(stage.seq - 1)
     return 0

@@ -27,274 +27,150 @@ from __future__ import annotations
 import asyncio
 import gc
 import time
-from typing import Any
-
-import numpy as np
 
 from .. import graph, messages
-from ..algorithms.detectors import Detection, make_detector
-from ..algorithms.foreground import ScanMismatch
-from ..algorithms.fusion import FusedFrame, Fuser, SensorPoints, inverse_pose
 from ..algorithms.people import warm_up
-from ..algorithms.pipeline import Params, SensorCal, SensorStage, people_of_frames
+from ..algorithms.pipeline import Params
+from ..io.calibration_file import site_calibration
+from ..stages import FusionStage, sensor_stages
 from .base import ServiceContext, await_consumers
 
 TICK_S = 0.01  # live: how often held frames are re-checked against the max wait
-CLUSTER_BATCH = 64  # frames clustered in one mean shift call (--fast; beyond this, no gain: bench)
-TRACKS_FRESH_NS = 300_000_000  # tracks older than this are not used for motion compensation
 
 
-def load_calibration(ctx: ServiceContext) -> tuple[dict[str, SensorCal], dict[str, Any]]:
-    """Calibration and saved background models, when the site has them."""
-    site = ctx.site
-    cal: dict[str, SensorCal] = {}
-    backgrounds: dict[str, Any] = {}
-    path = site.calibration_file
-    if path is None or not path.exists():
-        return cal, backgrounds
-    from ..io.calibration_file import CalibrationFileError, load_backgrounds, read_calibration
+class FusionService:
+    """The bus side of the fusion stage: one queue of everything that arrives, decoded
+    and handed to the stage; what the stage makes is published and acknowledged."""
 
-    try:
-        c = read_calibration(path)
-        for sid, s in c.sensors.items():
-            cal[sid] = SensorCal(s.x, s.y, s.yaw, s.time_offset_ms)
-    except CalibrationFileError as e:
-        ctx.report(f"fusion: {e}; using the site file's poses")
-    backgrounds.update(load_backgrounds(path, [s.id for s in site.sensors], lambda line: ctx.report(
-        f"fusion: {line}; learning that sensor's background from its first scans")))
-    return cal, backgrounds
+    def __init__(self, ctx: ServiceContext):
+        self.ctx = ctx
+        site = ctx.site
+        params = Params.from_site(site)
+        self.fast = ctx.options.fast
+        calibration, backgrounds = site_calibration(site, lambda line: ctx.report(f"fusion: {line}"))
+        self.stage = FusionStage(site.reference.id, params, sensor_stages(site, params, calibration, backgrounds),
+                                 live=not self.fast, report=ctx.report)
+        # Live, a pump waits while fusion is busy and its bounded subscription drops the
+        # oldest (ServiceContext.subscribe_input): fusion catches up with fresh scans instead
+        # of lagging ever more. Calibration and end markers are never dropped.
+        self.queue: asyncio.Queue = asyncio.Queue(maxsize=0 if self.fast else 1)
+        bus, keys = ctx.bus, ctx.keys
+        self.subs = []
+        for s in site.sensors:
+            self.subs.append(("scan", s.id, ctx.subscribe_input(keys.scan(s.id))))
+            if s.mobile:
+                self.subs.append(("odom", s.id, ctx.subscribe_input(keys.odom(s.id))))
+        self.subs.append(("calibration", "", bus.subscribe(keys.calibration)))
+        self.subs.append(("end", "", bus.subscribe(keys.end("*"))))
+        if not self.fast:
+            # live only: under --fast the tracker runs frames behind, its tracks never fresh
+            # enough to move another sensor's points to a frame's time (stages.TRACKS_FRESH_NS)
+            self.subs.append(("tracks", "", ctx.subscribe_input(keys.tracks)))
+        self.fg_pub = {s.id: bus.publisher(keys.foreground(s.id), reliable=self.fast, check=False, batch=self.fast)
+                       for s in site.sensors}
+        self.det_pub = bus.publisher(keys.detections, reliable=True, check=False, batch=self.fast)
+        self.gate = ctx.gate(graph.DETECTIONS)
+        self.last_scan_seq: dict[str, int] = {}
+        self.calibration_problem = ""
+        self.bad_messages = 0  # payloads that did not decode (the stage counts the scans that do not fit)
+        ctx.counters.update(frames=0, scans=0, bad=0, late=0)
 
+    def wall(self) -> float | None:
+        return None if self.fast else time.monotonic()
 
-def make_stages(ctx: ServiceContext, params: Params) -> dict[str, SensorStage]:
-    cal, backgrounds = load_calibration(ctx)
-    stages = {}
-    for s in ctx.site.sensors:
-        c = cal.get(s.id)
-        if c is None:
-            c = SensorCal(s.pose.x, s.pose.y, s.pose.yaw, 0.0) if s.pose else SensorCal()
-            if s.pose is None:
-                ctx.report(f"fusion: sensor {s.id!r} has no pose in the site file and no calibration; placed at the origin")
-        det = make_detector(s.detector, params.fusion_table, backgrounds.get(s.id), s.range_max)
-        stages[s.id] = SensorStage(s.id, det, c, s.mobile)
-    return stages
+    async def run(self) -> int:
+        ctx = self.ctx
 
+        async def pump(what: str, sensor: str, sub) -> None:
+            async for batch in sub.batches():
+                await self.queue.put((what, sensor, batch))
 
-def detections_message(seq: int, fr: FusedFrame, people: list, ref_pose: tuple[float, float, float] | None) -> dict:
-    dets = []
-    for p in people:
-        # legs: (x, y) tuples of floats, written as msgpack arrays like lists
-        d: dict[str, Any] = {"x": p.x, "y": p.y, "score": p.score, "legs": p.legs, "sensors": sorted(p.sensors)}
-        if ref_pose is not None:
-            sx, sy = inverse_pose(np.array([[p.x, p.y]]), *ref_pose)[0]
-            d["sx"], d["sy"] = float(sx), float(sy)
-        dets.append(d)
-    fields: dict[str, Any] = dict(frame=fr.frame, scan_seqs=dict(fr.scan_seqs), detections=dets,
-                                  points=messages.points_bytes(fr.points))
-    if fr.free:
-        fields["free"] = [dict(sensor=f.sensor, x=f.x, y=f.y, yaw=f.yaw, angle_min=f.angle_min,
-                               angle_increment=f.angle_increment, bins=len(f.ranges)) for f in fr.free]
-        fields["free_ranges"] = messages.f32_bytes(np.concatenate([f.ranges for f in fr.free]))
-    if ref_pose is not None:
-        fields["ref_pose"] = [float(v) for v in ref_pose]
-    return messages.make("detections", "fusion", seq, fr.t_ns, **fields)
+        async def ticker() -> None:
+            while True:
+                await asyncio.sleep(TICK_S)
+                await self.queue.put(("tick", "", []))
 
-
-def process_scans(stage: SensorStage, msgs: list[dict], ctx: ServiceContext) -> list[tuple[SensorPoints, Detection, dict]]:
-    """One sensor's scan messages, in order: runs of one geometry go through the detector as
-    one stack (a replay's scans all share one); a bad scan is reported and left out."""
-    out: list[tuple[SensorPoints, Detection, dict]] = []
-    run: list[tuple[dict, np.ndarray]] = []
-
-    def bad(msg: dict, e: Exception) -> None:
-        ctx.count("bad")
-        ctx.report(f"fusion: {stage.id} scan {msg.get('seq')}: {e}")
-
-    def flush() -> None:
-        if not run:
-            return
-        first = run[0][0]
+        pumps = [asyncio.ensure_future(pump(w, s, sub)) for w, s, sub in self.subs]
+        ctx.announce()
+        await await_consumers(ctx, graph.DETECTIONS)
+        tick_task = None if self.fast else asyncio.ensure_future(ticker())
+        stop_task = asyncio.ensure_future(ctx.stopping.wait())
         try:
-            done = stage.process_many([int(m["stamp_ns"]) for m, _ in run], np.stack([r for _, r in run]),
-                                      float(first["angle_min"]), float(first["angle_increment"]), [int(m["seq"]) for m, _ in run])
-            out.extend((sp, det, m) for (sp, det), (m, _) in zip(done, run, strict=True))
-        except ScanMismatch:
-            # Only a scan that does not fit the sensor is bad input; any other exception
-            # is a bug and ends the service (the supervisor restarts it) with nothing half done.
-            for m, r in run:  # find the bad one(s): scan by scan
+            while not self.stage.done:
+                get = asyncio.ensure_future(self.queue.get())
+                done, _ = await asyncio.wait([get, stop_task], return_when=asyncio.FIRST_COMPLETED)
+                if get not in done:
+                    get.cancel()
+                    break
+                await self.handle(*get.result())
+        finally:
+            for t in pumps:
+                t.cancel()
+            if tick_task is not None:
+                tick_task.cancel()
+            stop_task.cancel()
+        # end of input (or stop): what is still held goes out, then the end marker
+        await self.emit(flush=True)
+        for sid, last in self.last_scan_seq.items():
+            ctx.consumed(graph.scan_stream(sid), last)
+        ctx.flush_acks()
+        if ctx.stopping.is_set() and not self.stage.done:
+            return 0
+        ctx.end(graph.DETECTIONS, self.stage.seq - 1)
+        ctx.set_state("draining")
+        await self.gate.drained(self.stage.seq - 1)
+        return 0
+
+    async def handle(self, what: str, sensor: str, batch: list[tuple[str, bytes]]) -> None:
+        ctx, stage, wall = self.ctx, self.stage, self.wall()
+        decoded = []
+        for key, payload in batch:
+            try:
+                decoded.append(messages.decode(payload, check=False))
+            except messages.MessageError as e:
+                self.bad_messages += 1
+                ctx.report(f"fusion: bad message on {key}: {e}")
+        if what == "scan":
+            self.publish_foreground(stage.on_scans(sensor, decoded, wall))
+            if decoded:
+                self.last_scan_seq[sensor] = int(decoded[-1]["seq"])
+        elif what == "tick":
+            self.publish_foreground(stage.tick(wall))
+        for msg in decoded if what != "scan" else ():
+            kind = msg.get("kind")
+            if what == "odom":
+                self.publish_foreground(stage.on_odom(sensor, msg, wall))
+                ctx.consumed(graph.odom_stream(sensor), int(msg["seq"]))
+            elif what == "calibration" and kind == "calibration":
                 try:
-                    sp, det = stage.process(int(m["stamp_ns"]), r, float(m["angle_min"]), float(m["angle_increment"]), int(m["seq"]))
-                    out.append((sp, det, m))
-                except ScanMismatch as e:
-                    bad(m, e)
-        run.clear()
+                    stage.on_calibration(msg)
+                except messages.MessageError as e:
+                    self.bad_messages += 1
+                    if str(e) != self.calibration_problem:  # time-sync repeats it every second
+                        self.calibration_problem = str(e)
+                        ctx.report(f"fusion: bad calibration message, the last good one kept: {e}")
+            elif what == "tracks" and kind == "tracks":
+                stage.on_tracks(msg)
+            elif what == "end" and kind == "end":
+                self.publish_foreground(stage.on_end(msg, wall))
+        await self.emit()
+        ctx.counters.update(scans=stage.scans, bad=stage.bad + self.bad_messages, late=stage.dropped_late)
 
-    geometry = None
-    for msg in msgs:
-        try:
-            ranges = messages.f32_array(msg["ranges"])
-            g = (float(msg["angle_min"]), float(msg["angle_increment"]), len(ranges))
-            int(msg["stamp_ns"]), int(msg["seq"])
-        except (KeyError, TypeError, ValueError) as e:
-            bad(msg, e)
-            continue
-        if g != geometry:
-            flush()
-            geometry = g
-        run.append((msg, ranges))
-    flush()
-    return out
+    def publish_foreground(self, fgs: list[dict]) -> None:
+        for fg in fgs:
+            self.fg_pub[fg["sensor"]].put_bytes(messages.encode(fg, check=False))
+
+    async def emit(self, flush: bool = False) -> None:
+        ctx = self.ctx
+        for fr in self.stage.frames(self.wall(), flush=flush):
+            await self.gate.room(fr.message["seq"])
+            self.det_pub.put_bytes(messages.encode(fr.message, check=False))
+            for sid, a in fr.acks.items():
+                ctx.consumed(graph.scan_stream(sid), a)
+        ctx.counters["frames"] = self.stage.seq
 
 
 async def main(ctx: ServiceContext) -> int:
-    site = ctx.site
-    params = Params.from_site(site)
     warm_up()  # the clustering kernels, loaded now rather than in the first frame
     gc.freeze()  # numba's objects (~10^5) live as long as the process: out of the collector's sight
-    stages = make_stages(ctx, params)
-    ref = site.reference.id
-    fuser = Fuser(ref, list(stages), params.fusion)
-    fast = ctx.options.fast
-    queue: asyncio.Queue = asyncio.Queue()
-
-    subs = []
-    for s in site.sensors:
-        subs.append(("scan", s.id, ctx.bus.subscribe(ctx.keys.scan(s.id))))
-        if s.mobile:
-            subs.append(("odom", s.id, ctx.bus.subscribe(ctx.keys.odom(s.id))))
-    subs.append(("calibration", "", ctx.bus.subscribe(ctx.keys.calibration)))
-    subs.append(("end", "", ctx.bus.subscribe(ctx.keys.end("*"))))
-    if not fast:
-        # live only: under --fast the tracker runs frames behind, its tracks never fresh
-        # enough to move another sensor's points to a frame's time (TRACKS_FRESH_NS)
-        subs.append(("tracks", "", ctx.bus.subscribe(ctx.keys.tracks)))
-    fg_pub = {s.id: ctx.bus.publisher(ctx.keys.foreground(s.id), reliable=fast, check=False, batch=fast)
-              for s in site.sensors}
-    det_pub = ctx.bus.publisher(ctx.keys.detections, reliable=True, check=False, batch=fast)
-    gate = ctx.gate(graph.DETECTIONS)
-
-    async def pump(what: str, sensor: str, sub) -> None:
-        async for batch in sub.batches():
-            await queue.put((what, sensor, batch))
-
-    pumps = [asyncio.ensure_future(pump(w, s, sub)) for w, s, sub in subs]
-    ctx.announce()
-    await await_consumers(ctx, graph.DETECTIONS)
-
-    seq = 0
-    fg_seq = {s.id: 0 for s in site.sensors}
-    fuser_end_pending: dict[str, int] = {}  # sensors whose end marker overtook their last scans
-    motion: tuple[int, np.ndarray, np.ndarray] | None = None  # stamp, positions, velocities
-    last_scan_seq: dict[str, int] = {}
-    last_odom_seq: dict[str, int] = {}
-    ctx.counters.update(frames=0, scans=0, bad=0, late=0)
-
-    async def emit(frames: list[FusedFrame]) -> None:
-        nonlocal seq
-        for at in range(0, len(frames), CLUSTER_BATCH):
-            chunk = frames[at:at + CLUSTER_BATCH]
-            for fr, people in zip(chunk, people_of_frames(chunk, params.clustering), strict=True):
-                st = stages[ref]
-                ref_pose = st.pose_at(fr.t_ns) if st.mobile else None
-                await gate.room(seq)
-                det_pub.put_bytes(messages.encode(detections_message(seq, fr, people, ref_pose), check=False))
-                seq += 1
-                for sid, a in fr.acks.items():
-                    ctx.consumed(graph.scan_stream(sid), a)
-        ctx.counters["frames"] = seq
-
-    def motion_for_poll() -> tuple[np.ndarray, np.ndarray] | None:
-        if motion is None or not fuser.pending:
-            return None
-        if abs(fuser.pending[0].t_ns - motion[0]) > TRACKS_FRESH_NS:
-            return None
-        return motion[1], motion[2]
-
-    def wall() -> float | None:
-        return None if fast else time.monotonic()
-
-    async def ticker() -> None:
-        while True:
-            await asyncio.sleep(TICK_S)
-            await queue.put(("tick", "", []))
-
-    tick_task = None if fast else asyncio.ensure_future(ticker())
-    stop_task = asyncio.ensure_future(ctx.stopping.wait())
-    try:
-        while True:
-            get = asyncio.ensure_future(queue.get())
-            done, _ = await asyncio.wait([get, stop_task], return_when=asyncio.FIRST_COMPLETED)
-            if get not in done:
-                get.cancel()
-                break
-            what, sensor, batch = get.result()
-            decoded = []
-            for _key, payload in batch:
-                try:
-                    decoded.append(messages.decode(payload, check=False))
-                except messages.MessageError as e:
-                    ctx.count("bad")
-                    ctx.report(f"fusion: bad message on {_key}: {e}")
-            if what == "scan":
-                for sp, det, msg in process_scans(stages[sensor], decoded, ctx):
-                    fg = messages.make(
-                        "foreground", "fusion", fg_seq[sensor], int(msg["stamp_ns"]), sensor=sensor,
-                        scan_seq=int(msg["seq"]), detector=stages[sensor].detector.name,
-                        points=messages.points_bytes(det.points), beams=messages.i32_bytes(det.beams),
-                        scores=messages.f32_bytes(det.scores),
-                    )
-                    fg_seq[sensor] += 1
-                    fg_pub[sensor].put_bytes(messages.encode(fg, check=False))
-                    fuser.add(sp, wall())
-                    last_scan_seq[sensor] = int(msg["seq"])
-                    ctx.count("scans")
-            else:
-                for msg in decoded:
-                    if what == "odom":
-                        st = stages[sensor]
-                        if st.odom is not None:
-                            st.odom.add(st.t_ref(int(msg["stamp_ns"])), float(msg["x"]), float(msg["y"]), float(msg["yaw"]))
-                        last_odom_seq[sensor] = int(msg["seq"])
-                        ctx.consumed(graph.odom_stream(sensor), int(msg["seq"]))
-                    elif what == "calibration" and msg.get("kind") == "calibration":
-                        for sid, c in msg.get("sensors", {}).items():
-                            if sid in stages:
-                                stages[sid].cal = SensorCal(float(c["x"]), float(c["y"]), float(c["yaw"]),
-                                                            float(c.get("time_offset_ms", 0.0)))
-                    elif what == "tracks" and msg.get("kind") == "tracks":
-                        trs = msg.get("tracks", [])
-                        motion = (int(msg["stamp_ns"]), np.array([[t["x"], t["y"]] for t in trs]).reshape(-1, 2),
-                                  np.array([[t["vx"], t["vy"]] for t in trs]).reshape(-1, 2))
-                    elif what == "end" and msg.get("kind") == "end":
-                        src, stream = msg.get("source"), msg.get("stream", "")
-                        if src in stages and stream == graph.scan_stream(src):
-                            if int(msg.get("last_seq", -1)) > last_scan_seq.get(src, -1):
-                                # the end overtook scans still in flight: note it, end once they are in
-                                fuser_end_pending[src] = int(msg["last_seq"])
-                            else:
-                                fuser.end(src)
-            for src, last in list(fuser_end_pending.items()):
-                if last_scan_seq.get(src, -1) >= last:
-                    fuser.end(src)
-                    del fuser_end_pending[src]
-            await emit(fuser.poll(wall(), motion_for_poll()))
-            ctx.counters["late"] = fuser.dropped_late
-            if fuser.all_ended and not fuser_end_pending:
-                break
-    finally:
-        for t in pumps:
-            t.cancel()
-        if tick_task is not None:
-            tick_task.cancel()
-        stop_task.cancel()
-    # end of input (or stop): what is still held goes out, then the end marker
-    await emit(fuser.poll(flush=True))
-    for sid, last in last_scan_seq.items():
-        ctx.consumed(graph.scan_stream(sid), last)
-    ctx.flush_acks()
-    if ctx.stopping.is_set() and not fuser.all_ended:
-        return 0
-    ctx.end(graph.DETECTIONS, seq - 1)
-    ctx.set_state("draining")
-    await gate.drained(seq - 1)
-    return 0
-
+    return await FusionService(ctx).run()

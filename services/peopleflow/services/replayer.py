@@ -15,7 +15,7 @@ import time
 from .. import graph, messages
 from ..config import Sensor
 from ..io.records import Odom, ReadStats, Scan
-from .base import ServiceContext
+from .base import ServiceContext, await_consumers
 
 YIELD_EVERY = 64  # give the loop a turn (acks, signals) at least this often
 WAIT_FOR_CONSUMERS_S = 120.0
@@ -62,9 +62,12 @@ async def main(ctx: ServiceContext, sensor: Sensor) -> int:
     odom_pub = ctx.bus.publisher(ctx.keys.odom(sensor.id), reliable=True, check=False, batch=opts.fast)
     scan_gate, odom_gate = ctx.gate(scan_stream), ctx.gate(odom_stream)
     ctx.announce()
-    missing = await ctx.bus.wait_for_services(graph.consumers(ctx.site, scan_stream, opts.graph), WAIT_FOR_CONSUMERS_S)
-    if missing:
-        ctx.report(f"{sensor.id}: consumers not up after {WAIT_FOR_CONSUMERS_S:.0f} s: {', '.join(sorted(missing))}; replaying anyway")
+    if opts.fast:
+        await await_consumers(ctx, scan_stream)  # nothing may be lost: as long as they take
+    else:
+        missing = await ctx.bus.wait_for_services(graph.consumers(ctx.site, scan_stream, opts.graph), WAIT_FOR_CONSUMERS_S)
+        if missing:
+            ctx.report(f"{sensor.id}: consumers not up after {WAIT_FOR_CONSUMERS_S:.0f} s: {', '.join(sorted(missing))}; replaying anyway")
 
     offset_ns = int(opts.extra.get("time_offset_ms", 0.0) * 1e6)
     t0_ns = opts.extra.get("t0_ns")

@@ -16,7 +16,8 @@ first `learn_scans` scans), and every `every_s` (20 s of data) re-runs the fine 
 the temporal correlation around the current offset (+- `max_step_ms`). An accepted
 estimate (correlation >= `min_score`) moves the offset (smoothed by `gain`), a drift in
 ppm is fitted over the accepted estimates, and the corrected calibration is published at
-once (and in every later message).
+once (and in every later message). The refinement itself is algorithms/offset_tracking.py;
+it runs in a thread, one at a time, on a snapshot of the data (LiveRefinement).
 """
 
 from __future__ import annotations
@@ -24,29 +25,25 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from .. import messages
 from ..algorithms import background as bg
-from ..algorithms import temporal
+from ..algorithms import offset_tracking
+from ..algorithms.offset_tracking import OffsetTracker, RefineJob, RefineParams
 from ..algorithms.params import from_dict
 from .base import ServiceContext
 
 
 @dataclass
-class TimesyncParams:
+class TimesyncParams(RefineParams):
+    """[timesync]: the service's own settings and the refinement's (RefineParams)."""
+
     period_s: float = 1.0
     refine: bool | None = None  # None: on when any sensor is live
-    window_s: float = 60.0
-    every_s: float = 20.0
-    max_step_ms: float = 200.0
-    min_score: float = 0.2
-    gain: float = 0.5
-    learn_scans: int = 500
-    fg_push_m: float = 0.045
     background_every_s: float = 10.0
 
 
@@ -77,92 +74,66 @@ def initial_calibration(ctx: ServiceContext) -> tuple[str, dict[str, dict[str, f
     return site.reference.id, sensors, where
 
 
-class OffsetTracker:
-    """Live refinement of one sensor's clock offset against the reference (no bus, no clock).
+class LiveRefinement:
+    """The trackers' refinements, run off the event loop one at a time.
 
-    Feed every scan of both sensors with `add`; `poll` returns a new offset (ms) when a
-    refinement was accepted, else None.
+    `add` and `poll` are called on the loop, by every sensor's listener. A refinement works
+    on the snapshot `OffsetTracker.take` makes there, so the scans that keep coming while it
+    runs in its thread change nothing it reads (iterating the trackers' deques from the
+    thread failed with "deque mutated during iteration", and took the listener down).
+    A refinement that fails is reported (one line; `refine_errors` in the status) and the
+    trackers keep being refined as usual.
     """
 
-    def __init__(self, sensor: str, reference: str, cal: dict[str, dict[str, float]],
-                 models: dict[str, bg.BackgroundModel | None], params: TimesyncParams):
-        self.sensor, self.reference, self.params = sensor, reference, params
-        self.cal = cal
-        self.models = dict(models)
-        self.learn: dict[str, list[np.ndarray]] = {reference: [], sensor: []}
-        self.buf: dict[str, deque] = {reference: deque(), sensor: deque()}
-        self.last_refine_ns: int | None = None
-        self.history: list[tuple[float, float]] = []  # (reference time s, accepted offset ms)
-        self.drift_ppm: float | None = None
+    def __init__(self, trackers: dict[str, OffsetTracker], report: Callable[[str], None],
+                 count: Callable[[str], None], accepted: Callable[[str, OffsetTracker, float], None]):
+        self.trackers = trackers
+        self._report, self._count, self._accepted = report, count, accepted
+        self._task: asyncio.Future | None = None
 
     def add(self, sid: str, stamp_ns: int, angle_min: float, angle_increment: float, ranges: np.ndarray) -> None:
-        if sid not in self.buf:
+        for tr in self.trackers.values():
+            tr.add(sid, stamp_ns, angle_min, angle_increment, ranges)
+
+    def poll(self) -> None:
+        """Start the refinement of a tracker that is due, unless one is running."""
+        if self.busy:
             return
-        m = self.models.get(sid)
-        if m is None or len(m.mean) != len(ranges):
-            self.learn[sid].append(np.asarray(ranges, dtype=np.float32))
-            if len(self.learn[sid]) >= self.params.learn_scans:
-                self.models[sid] = bg.fit(np.stack(self.learn[sid]), angle_min, angle_increment)
-                self.learn[sid] = []
-            return
-        fg = bg.foreground_mask(m, ranges, k=3.0, min_gap=0.15)
-        if not fg.any():
-            xy = np.zeros((0, 2))
-        else:
-            a = angle_min + angle_increment * np.nonzero(fg)[0]
-            r = np.asarray(ranges, dtype=np.float64)[fg] + self.params.fg_push_m
-            from ..algorithms import icp  # scipy: loaded only once there are scans to align
+        for tid, tr in self.trackers.items():
+            if tr.ready():
+                self._task = asyncio.ensure_future(self._run(tid, tr, tr.take()))
+                return
 
-            c = self.cal.get(sid, {})
-            xy = icp.transform(np.column_stack([r * np.cos(a), r * np.sin(a)]),
-                               (c.get("x", 0.0), c.get("y", 0.0), c.get("yaw", 0.0)))
-        q = self.buf[sid]
-        q.append((int(stamp_ns), xy))
-        while q and q[-1][0] - q[0][0] > self.params.window_s * 1e9:
-            q.popleft()
-
-    def _foreground(self, sid: str) -> temporal.Foreground | None:
-        q = self.buf[sid]
-        if len(q) < 10:
-            return None
-        stamps = np.array([s for s, _ in q], dtype=np.int64)
-        idx = np.concatenate([np.full(len(xy), i) for i, (_, xy) in enumerate(q)])
-        xy = np.vstack([xy for _, xy in q])
-        return temporal.Foreground(stamps, idx.astype(np.int64), xy)
-
-    def ready(self) -> bool:
-        q = self.buf[self.sensor]
-        if not q or not self.buf[self.reference]:
-            return False
-        newest = q[-1][0]
-        if self.last_refine_ns is None:
-            return newest - q[0][0] >= min(self.params.every_s, self.params.window_s) * 1e9
-        return newest - self.last_refine_ns >= self.params.every_s * 1e9
-
-    def refine(self) -> float | None:
-        """Run one refinement now (call when ready(); may take a second: run it off the loop)."""
-        q = self.buf[self.sensor]
-        self.last_refine_ns = q[-1][0]
-        fa, fb = self._foreground(self.reference), self._foreground(self.sensor)
-        if fa is None or fb is None:
-            return None
-        cur_ms = self.cal[self.sensor]["time_offset_ms"]
+    async def _run(self, tid: str, tr: OffsetTracker, job: RefineJob) -> None:
         try:
-            res = temporal.foreground_offset(fa, fb, center_s=cur_ms / 1e3, max_offset_s=self.params.max_step_ms / 1e3,
-                                             min_overlap=0.5)
-        except ValueError:
-            return None
-        if res.score < self.params.min_score or res.warnings:
-            return None
-        new_ms = cur_ms + self.params.gain * (res.offset_ms - cur_ms)
-        t_ref_s = float(fb.stamps_ns[-1]) / 1e9 + new_ms / 1e3
-        self.history.append((t_ref_s, res.offset_ms))
-        if len(self.history) >= 3:
-            t, o = np.array(self.history).T
-            if np.ptp(t) > 0:
-                slope = np.polyfit(t - t[0], o, 1)[0]  # ms per s
-                self.drift_ppm = float(slope * 1e3)  # 1 ms/s = 1000 ppm
-        return new_ms
+            found = await asyncio.to_thread(offset_tracking.estimate, job, tr.params)
+        except Exception as e:  # noqa: BLE001 - one bad window must not end the refinement for good
+            self._count("refine_errors")
+            self._report(f"timesync: refining {tid}'s clock offset failed ({type(e).__name__}: {e}); "
+                         f"next try in {tr.params.every_s:g} s of data")
+            return
+        new_ms = tr.accept(job, found)
+        if new_ms is not None:
+            self._accepted(tid, tr, new_ms)
+
+    @property
+    def busy(self) -> bool:
+        return self._task is not None and not self._task.done()
+
+    async def close(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            await asyncio.gather(self._task, return_exceptions=True)
+
+
+def read_scan(payload: bytes) -> tuple[int, float, float, np.ndarray] | None:
+    """(stamp ns, angle_min, angle_increment, ranges) of a scan message; None for a bad one."""
+    try:
+        msg = messages.decode(payload, check=False)
+        return (int(msg["stamp_ns"]), float(msg["angle_min"]), float(msg["angle_increment"]),
+                messages.f32_array(msg["ranges"]))
+    except (messages.MessageError, KeyError, TypeError, ValueError):
+        return None
 
 
 async def main(ctx: ServiceContext) -> int:
@@ -227,28 +198,26 @@ async def main(ctx: ServiceContext) -> int:
                 if ticks % max(1, round(params.background_every_s / params.period_s)) == 0:
                     publish_backgrounds()  # for services that join late
 
+    def accepted(tid: str, tr: OffsetTracker, new_ms: float) -> None:
+        if ctx.stopping.is_set():
+            return
+        sensors[tid]["time_offset_ms"] = round(new_ms, 3)
+        if tr.drift_ppm is not None:
+            sensors[tid]["drift_ppm"] = round(tr.drift_ppm, 3)
+        ctx.count("corrections")
+        publish()
+
+    live = LiveRefinement(trackers, ctx.report, ctx.count, accepted)
+
     async def listen(sid: str, sub) -> None:
         async for batch in sub.batches():
             for _, payload in batch:
-                try:
-                    msg = messages.decode(payload, check=False)
-                    ranges = messages.f32_array(msg["ranges"])
-                    stamp = int(msg["stamp_ns"])
-                    a0, da = float(msg["angle_min"]), float(msg["angle_increment"])
-                except (messages.MessageError, KeyError, TypeError, ValueError):
+                scan = read_scan(payload)
+                if scan is None:
                     ctx.count("bad_scans")
                     continue
-                for tr in trackers.values():
-                    tr.add(sid, stamp, a0, da, ranges)
-            for tid, tr in trackers.items():
-                if tr.ready():
-                    new_ms = await asyncio.to_thread(tr.refine)
-                    if new_ms is not None and not ctx.stopping.is_set():
-                        sensors[tid]["time_offset_ms"] = round(new_ms, 3)
-                        if tr.drift_ppm is not None:
-                            sensors[tid]["drift_ppm"] = round(tr.drift_ppm, 3)
-                        ctx.count("corrections")
-                        publish()
+                live.add(sid, *scan)
+            live.poll()
 
     tasks = [asyncio.ensure_future(ticker())] + [asyncio.ensure_future(listen(sid, sub)) for sid, sub in subs]
     try:
@@ -257,5 +226,6 @@ async def main(ctx: ServiceContext) -> int:
         for t in tasks:
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
+        await live.close()
     return 0
 
