@@ -189,7 +189,7 @@ class Subscription:
     """
 
     def __init__(self, session: zenoh.Session, key: str, loop: asyncio.AbstractEventLoop,
-                 max_pending: int | None = None):
+                 max_pending: int | None = None, history: int = 0, recover: bool = True):
         self.key = key
         self._loop = loop
         # Live paths bound the backlog and drop the oldest samples (counted in `dropped`);
@@ -203,8 +203,15 @@ class Subscription:
         self.samples = 0  # zenoh samples
         self.bad = 0
         self.missed = 0  # samples of reliable publishers lost and not recovered
-        self._sub = zext.declare_advanced_subscriber(
-            session, key, self._on_sample, recovery=zext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+        # history: also the last `history` samples each reliable publisher of the key still holds
+        # in its cache, late publishers included (a monitor sees a status sent long ago at once).
+        # recover=False: a monitor that only samples a stream does not fetch what it missed.
+        extra: dict[str, Any] = {}
+        if history:
+            extra["history"] = zext.HistoryConfig(detect_late_publishers=True, max_samples=history)
+        if recover:
+            extra["recovery"] = zext.RecoveryConfig(heartbeat=True)
+        self._sub = zext.declare_advanced_subscriber(session, key, self._on_sample, subscriber_detection=True, **extra)
         self._misses = self._sub.sample_miss_listener(self._on_miss)
 
     def _on_miss(self, miss: zext.Miss) -> None:  # zenoh thread
@@ -395,10 +402,13 @@ class Bus:
         self._pubs.append(publisher)
         return publisher
 
-    def subscribe(self, key: str, max_pending: int | None = None) -> Subscription:
-        """Subscribe to a key expression; `max_pending` bounds the backlog of a live path (oldest dropped)."""
+    def subscribe(self, key: str, max_pending: int | None = None, history: int = 0,
+                  recover: bool = True) -> Subscription:
+        """Subscribe to a key expression; `max_pending` bounds the backlog of a live path (oldest dropped);
+        `history` > 0 first delivers up to that many of the latest samples of each reliable publisher;
+        `recover=False` leaves lost samples lost (a monitor sampling a stream, not consuming it)."""
         assert self.session is not None and self._loop is not None
-        sub = Subscription(self.session, key, self._loop, max_pending)
+        sub = Subscription(self.session, key, self._loop, max_pending, history, recover)
         self._subs.append(sub)
         return sub
 

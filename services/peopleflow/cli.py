@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "recover": ("recover", "turn a truncated MCAP capture into a valid indexed one"),
     "export": ("export", "write tracks.csv, events.csv, detections.csv from an MCAP capture"),
     "events": ("events", "print a site's events live as they happen"),
+    "status": ("status", "state, rates, lag, restarts and losses of a running site's services, live from its bus"),
     "eval": ("evaluate", "score tracks against ground truth (CLEAR-MOT, detection AP, event F1)"),
     "fake-sensor": ("fake_sensor", "serve a fake SICK or Hokuyo sensor on TCP, with fault injection"),
 }

@@ -134,6 +134,8 @@ class Supervisor:
         self.fatal = False  # a failure that ends the run
         self.bus: Bus | None = None
         self._status_seq = 0
+        self._status_pub = None
+        self._status_at = 0.0
 
     def _argv(self, name: str, t0_ns: int | None, start_at: float, offsets: dict[str, float]) -> list[str]:
         o = self.options
@@ -177,6 +179,7 @@ class Supervisor:
 
         async with Bus(site, "supervisor", listen=True) as bus:
             self.bus = bus
+            bus.announce()  # alive/supervisor: `peopleflow status` tells a run from no run
             watch = bus.subscribe(bus.keys.status("*"))
             events = bus.subscribe(bus.keys.events("*"))
             watchers = [asyncio.ensure_future(self._watch(watch)), asyncio.ensure_future(self._watch(events))]
@@ -233,6 +236,8 @@ class Supervisor:
                 if time.time() - producers_done_at > RECORDER_CLOSE_S:
                     print("peopleflow run: recorder did not finish after every stream ended; stopping it", file=sys.stderr)
                     return self.rc
+            if time.monotonic() - self._status_at >= 1.0:
+                self._publish_own_status()
             await asyncio.sleep(0.05)
 
     def _failed(self, child: Child, code: int, finite: bool) -> None:
@@ -279,15 +284,22 @@ class Supervisor:
         self.fatal = self.fatal or fatal
 
     def _publish_own_status(self) -> None:
-        """The supervisor's view on the bus: restarts and the services given up on."""
+        """The supervisor's view on the bus, each second and at each failure: restarts per
+        service and the services given up on (`peopleflow status` reads it)."""
         if self.bus is None:
             return
+        if self._status_pub is None:
+            self._status_pub = self.bus.publisher(self.bus.keys.status("supervisor"))
         given_up = {c.name: c.given_up for c in self.children.values() if c.given_up}
-        counters = {"restarts": sum(c.restarts for c in self.children.values()), "given_up": len(given_up)}
+        counters: dict[str, Any] = {"pid": os.getpid(), "restarts": sum(c.restarts for c in self.children.values()),
+                                    "given_up": len(given_up)}
+        counters.update({f"restarts.{c.name}": c.restarts for c in self.children.values()})
+        counters.update({f"given_up.{n}": why for n, why in given_up.items()})
         message = "; ".join(f"{n} given up: {why}" for n, why in given_up.items())
         self._status_seq += 1
+        self._status_at = time.monotonic()
         with contextlib.suppress(Exception):  # status is best effort
-            self.bus.publisher(self.bus.keys.status("supervisor")).put(messages.make(
+            self._status_pub.put(messages.make(
                 "status", "supervisor", self._status_seq, time.time_ns(), service="supervisor",
                 state="degraded" if given_up else "running", message=message, counters=counters))
 
