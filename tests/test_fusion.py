@@ -1,6 +1,6 @@
 """Fusion on the reference clock with watermarks: frames come out in time order only
-when every live sensor has delivered data past them (or ended); live, a frame waits at
-most max_wait; poses and clock offsets are applied."""
+when every live sensor has delivered data past them (or ended); live, a frame waits for
+the scans nearest to it, at most max_wait; poses and clock offsets are applied."""
 
 from __future__ import annotations
 
@@ -87,17 +87,37 @@ def test_free_space_tells_occluded_from_gone():
     assert visible([fs], pts).tolist() == [False, True, False]  # behind the person; in view; behind the wall
 
 
-def test_live_frames_do_not_wait_and_take_the_slow_sensors_latest_scan():
-    f = Fuser("ref", ["ref", "other"], FusionParams(window_ms=60))  # default: no live wait
-    for k in range(4):  # other at 10 Hz: its period is learnt from its stamps
-        f.add(sp("other", 100 * k, k, ((5.0, 5.0),)), wall=0.1 * k)
-    f.add(sp("ref", 390, 0), wall=0.39)
-    out = f.poll(wall=0.39)  # at once, although other has nothing past 390 ms yet
-    assert len(out) == 1 and out[0].scan_seqs == {"ref": 0, "other": 3}  # 90 ms old: inside 1.5 periods
-    # with a moving person the old scan's points are moved by the track's velocity over 90 ms
-    f.add(sp("ref", 430, 1), wall=0.43)
-    fr = f.poll(wall=0.43, motion=(np.array([[5.13, 5.0]]), np.array([[1.0, 0.0]])))[0]
-    assert np.allclose(fr.points[fr.sensor_of == 1], [[5.13, 5.0]])
+def test_live_frames_wait_only_for_the_scans_nearest_in_time():
+    def fuser(**kw) -> Fuser:
+        f = Fuser("ref", ["ref", "other"], FusionParams(window_ms=60, **kw))
+        for k in range(4):  # other at 10 Hz: its period is learnt from its stamps
+            f.add(sp("other", 100 * k, k, ((5.0, 5.0),)), wall=0.1 * k)
+        return f
+
+    f = fuser()  # default: a live frame waits, at most max_wait_ms, for the scans nearest to it
+    f.add(sp("ref", 340, 0), wall=0.34)
+    out = f.poll(wall=0.34)  # other's latest (300) is nearer than its next (400): out at once
+    assert len(out) == 1 and out[0].scan_seqs == {"ref": 0, "other": 3}
+    f.add(sp("ref", 380, 1), wall=0.38)
+    assert f.poll(wall=0.38) == []  # other's next scan (400) will be nearer than 300: it waits
+    f.add(sp("other", 400, 4, ((5.0, 5.0),)), wall=0.40)
+    out = f.poll(wall=0.40)
+    assert len(out) == 1 and out[0].scan_seqs == {"ref": 1, "other": 4}  # the scan --fast takes
+    f.add(sp("ref", 460, 2), wall=0.46)
+    assert f.poll(wall=0.50) == []  # waiting for other's scan at 500 ...
+    out = f.poll(wall=0.57)  # ... which is late: out after max_wait_ms (100) with the latest
+    assert len(out) == 1 and out[0].scan_seqs == {"ref": 2, "other": 4}
+    # max_wait_ms = 0: never waits, other's latest scan joins (90 ms old: inside 1.5 periods)
+    g = fuser(max_wait_ms=0)
+    g.add(sp("ref", 390, 0), wall=0.39)
+    out = g.poll(wall=0.39)
+    assert len(out) == 1 and out[0].scan_seqs == {"ref": 0, "other": 3}
+    assert np.allclose(out[0].points[out[0].sensor_of == 1], [[5.0, 5.0]])  # not moved: compensate is off
+    # with compensate, an old scan's points are moved by the track's velocity over their age
+    h = fuser(max_wait_ms=0, compensate=True)
+    h.add(sp("ref", 390, 0), wall=0.39)
+    fr = h.poll(wall=0.39, motion=(np.array([[5.09, 5.0]]), np.array([[1.0, 0.0]])))[0]
+    assert np.allclose(fr.points[fr.sensor_of == 1], [[5.09, 5.0]])
     # --fast keeps the strict order: the same frame waits for other's data past it
     g = Fuser("ref", ["ref", "other"], FusionParams(window_ms=60))
     g.add(sp("other", 300, 0))

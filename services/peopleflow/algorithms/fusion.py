@@ -8,21 +8,25 @@ the platform and the platform's odometry pose at the scan's time: the site frame
 then the odometry frame).
 
 Each frame takes, per sensor, the scan nearest in time to the frame that is no older
-(or newer) than `window_ms`; points of a scan taken `dt` before the frame are moved by
-the velocity of the tracked person they belong to times `dt` (motion compensation),
-when the caller gives track motion.
+(or newer) than `window_ms`. With `compensate` and track motion from the caller, points
+of a scan taken `dt` before the frame are moved by the velocity of the tracked person
+they belong to times `dt`. It is off by default, so that live frames, --fast frames
+(which can never have fresh tracks) and the in-process chain hold the same points; on
+the simulated halls it moved MOTA by -0.004 (2 lasers) to +0.005 (8 lasers).
 
 Order by time with watermarks: sensors are separate processes that race each other in
 a --fast replay, so a frame at reference time t is emitted only once every live sensor
 has delivered data past t (its watermark) or ended.
 
-Live (the caller gives wall time), a frame does not wait for slower sensors by default
-(`max_wait_ms = 0`): it goes out as soon as the reference scan is in, with each other
-sensor's latest scan, moved by the tracked people's velocity over its age. For that a
-sensor's window is at least `live_window_periods` of its measured scan period (a 10 Hz
-Hokuyo next to a 25 Hz SICK is up to 100 ms old). With `max_wait_ms > 0` a frame waits
-at most that long (wall time) for the others; a sensor silent for `dead_after_ms` is
-never waited for: a dead sensor degrades coverage, never the pipeline.
+Live (the caller gives wall time), a frame waits only for the scans that belong to it:
+for each other sensor, while that sensor's next scan (its latest stamp plus its measured
+period) would be nearer in time to the frame than its latest one, so the frame takes
+the same scans as --fast. That costs at most half the slowest sensor's period plus its
+transport (a 10 Hz Hokuyo next to a 25 Hz SICK: up to 50 ms, about 12 ms on average), and
+never more than `max_wait_ms` of wall time; `max_wait_ms = 0` never waits (each other
+sensor's latest scan, up to `live_window_periods` of its period old). A sensor silent
+for `dead_after_ms` is never waited for: a dead sensor degrades coverage, never the
+pipeline.
 """
 
 from __future__ import annotations
@@ -40,11 +44,11 @@ import numpy as np
 @dataclass(frozen=True)
 class FusionParams:
     window_ms: float = 60.0  # a sensor's scan joins a frame if this close in time
-    max_wait_ms: float = 0.0  # live: a frame waits at most this (wall time) for other sensors (0: never)
+    max_wait_ms: float = 100.0  # live: a frame waits at most this (wall time) for its other sensors' scans (0: never)
     live_window_periods: float = 1.5  # live: a sensor's window covers this many of its scan periods
     dead_after_ms: float = 1000.0  # live: a sensor silent this long is not waited for
     keep_ms: float = 2000.0  # history of scans kept per sensor (reference time)
-    compensate: bool = True  # move points of tracked people by their motion over the scan's age
+    compensate: bool = False  # move points of tracked people by their motion over the scan's age
     compensate_radius_m: float = 0.6
     max_pending: int = 10000  # frames held while waiting (bounded memory if a sensor stalls)
 
@@ -284,12 +288,17 @@ class Fuser:
             return False
         if wall is None:  # --fast / offline: strict order, wait for the data or the end
             return True
-        if self.p.max_wait_ms <= 0:  # live, no waiting: the latest scans, motion-compensated
+        if self.p.max_wait_ms <= 0:  # live, no waiting: the latest scans
             return False
         if arrived is not None and (wall - arrived) * 1e3 >= self.p.max_wait_ms:
             return False
         seen = self.last_wall[s]
-        return not (seen is None or (wall - seen) * 1e3 >= self.p.dead_after_ms)
+        if seen is None or (wall - seen) * 1e3 >= self.p.dead_after_ms:
+            return False
+        # the latest scan is at or before t: wait only if the next one would be nearer
+        period = self.period_ns.get(s)
+        last = self.watermark[s]
+        return period is None or last + period - t_ns < t_ns - last
 
     def poll(self, wall: float | None = None, motion: tuple[np.ndarray, np.ndarray] | None = None, flush: bool = False) -> list[FusedFrame]:
         """Frames that are ready now. wall: the caller's monotonic seconds in live runs

@@ -16,10 +16,11 @@ the service exits when tracking and the recorder have drained it. Frames are clu
 a batch at a time (one mean shift call for up to CLUSTER_BATCH frames, each as if
 alone) and a batch of one sensor's scans goes through its detector as one stack. The
 tracker runs frames behind under --fast, so there is no motion compensation there (nor
-a tracks subscription). Live: a frame goes out
-as soon as its reference scan is processed, with the other sensors' latest scans moved
-by the tracked people's motion (algorithms/fusion.py; [fusion] max_wait_ms > 0 makes it
-wait that long for slower sensors instead); a silent sensor is never waited for.
+a tracks subscription). Live: a frame goes out once its reference scan is processed and
+each other sensor's scan nearest to it in time is in (algorithms/fusion.py: a wait of at
+most half that sensor's period plus transport, bounded by [fusion] max_wait_ms; 0 takes
+the latest scans at once); a silent sensor is never waited for. Live with [fusion]
+compensate = true, the other sensors' points are moved by the tracked people's motion.
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ class FusionService:
                 self.subs.append(("odom", s.id, ctx.subscribe_input(keys.odom(s.id))))
         self.subs.append(("calibration", "", bus.subscribe(keys.calibration)))
         self.subs.append(("end", "", bus.subscribe(keys.end("*"))))
-        if not self.fast:
+        if not self.fast and params.fusion.compensate:
             # live only: under --fast the tracker runs frames behind, its tracks never fresh
             # enough to move another sensor's points to a frame's time (stages.TRACKS_FRESH_NS)
             self.subs.append(("tracks", "", ctx.subscribe_input(keys.tracks)))
