@@ -165,3 +165,25 @@ def test_odd_numbers_and_texts_are_written_as_a_csv_reader_expects(tmp_path):
     assert read(tmp_path / "events.csv")[1] == ["1375192800041", "2", "enter", "0.0000", "1.0000", "0.5000",
                                                 'gate "A", north']
     assert read(tmp_path / "detections.csv")[1] == ["1375192800041", "0.5000", "0.0000", "0.7500"]
+
+
+def test_append_cuts_back_to_a_checkpoint_and_to_a_whole_line(tmp_path):
+    """A restarted recorder: rows written after its last checkpoint come again, so the file is cut
+    back to the length the checkpoint saved; a row a kill cut in the middle goes too."""
+    with CsvOutputs(tmp_path) as out:
+        out.write(tracks_msg(0, T, [track(1, 1.0, 2.0)]))
+        lengths = out.lengths()
+        out.write(tracks_msg(1, T + 20_000_000, [track(1, 1.1, 2.0)]))  # after the checkpoint
+    assert len(read(tmp_path / "tracks.csv")) == 3
+    with CsvOutputs(tmp_path, append=True, lengths=lengths) as out:
+        assert (tmp_path / "tracks.csv").stat().st_size == lengths["tracks"]
+        out.write(tracks_msg(1, T + 20_000_000, [track(1, 1.1, 2.0)]))  # re-delivered, written once
+    assert [r[0] for r in read(tmp_path / "tracks.csv")] == ["t_ms", "1375192800041", "1375192800061"]
+    with open(tmp_path / "events.csv", "a") as fh:
+        fh.write("1375192800041,7,ent")  # a kill in the middle of a row, no checkpoint to go by
+    with CsvOutputs(tmp_path, append=True) as out:
+        out.write(event_msg(0, T, 7, "enter", "west"))
+    assert read(tmp_path / "events.csv")[1:] == [["1375192800041", "7", "enter", "1.2500", "-2.5000", "3.1416", "west"]]
+    with CsvOutputs(tmp_path, append=True, lengths={"detections": 0}):  # never into the header
+        pass
+    assert read(tmp_path / "detections.csv") == [["t_ms", "x_m", "y_m", "score"]]

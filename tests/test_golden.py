@@ -47,34 +47,35 @@ def assert_same(a: dict[str, bytes], b: dict[str, bytes], what: str) -> None:
 
 @pytest.fixture(scope="module")
 def hall(tmp_path_factory) -> Path:
+    """60 s of the simulated hall, calibrated as a user does (backgrounds from the whole log)."""
     folder = tmp_path_factory.mktemp("golden_hall")
     site = write_scenario(presets.get("hall"), 60.0, folder, seed=4, include_poses=True)
     site.write_text(site.read_text().replace('name = "hall"', f'name = "{unique_site_name("g")}"'))
+    r = subprocess.run([PEOPLEFLOW, "calibrate", str(site)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
     return site
 
 
+@pytest.fixture(scope="module")
+def hall_run(hall, tmp_path_factory) -> tuple[Path, dict[str, bytes]]:
+    out = tmp_path_factory.mktemp("golden_run") / "out"
+    return out, run_fast(hall, out)
+
+
 @pytest.mark.slow
-def test_run_fast_writes_what_the_in_process_chain_writes_on_a_hall(hall, tmp_path):
-    first = run_fast(hall, tmp_path / "run1")
+def test_run_fast_writes_what_the_in_process_chain_writes_on_a_hall(hall, hall_run, tmp_path):
+    first = hall_run[1]
     assert first["tracks.csv"].count(b"\n") > 100, "people were tracked"
     assert_same(first, run_fast(hall, tmp_path / "run2"), "two runs of run --fast")
     assert_same(first, in_process(hall, tmp_path / "chain"), "run --fast and the in-process chain")
 
 
 @pytest.mark.slow
-def test_run_fast_tracks_the_hall_well(hall, tmp_path):
+def test_run_fast_tracks_the_hall_well(hall, hall_run):
     """The quality figures of what users get: scored on run's own tracks.csv."""
-    import shutil
-
-    site = tmp_path / "site" / "site.toml"
-    shutil.copytree(hall.parent, site.parent)
-    r = subprocess.run([PEOPLEFLOW, "calibrate", str(site)], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-3000:]  # as a user does: backgrounds from the whole log
-    out = tmp_path / "out"
-    run_fast(site, out)
     truth = ev.read_tracks(hall.parent / "truth" / "tracks.csv")
     ev.mark_visible(truth)
-    mot = ev.clear_mot(truth, ev.read_tracks(out / "tracks.csv"), 0.5)
+    mot = ev.clear_mot(truth, ev.read_tracks(hall_run[0] / "tracks.csv"), 0.5)
     assert mot.mota >= 0.85, mot
     assert mot.id_switches <= 0.02 * mot.gt, mot
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 
 import pytest
@@ -11,7 +12,7 @@ from message_examples import examples
 from peopleflow import messages
 from peopleflow.bus import Keys
 from peopleflow.io.capture import CaptureReader, capture_files, iter_raw, read_capture
-from peopleflow.io.mcap_writer import CaptureWriter, bus_channel, capture_set
+from peopleflow.io.mcap_writer import CaptureWriter, bus_channel, capture_index, capture_set
 from peopleflow.io.recover import is_indexed
 from recorder_util import scan_payloads
 
@@ -209,3 +210,150 @@ def test_read_sensor_scans_gives_one_sensors_records_in_order(tmp_path):
     (o,) = [r for r in recs if isinstance(r, Odom)]
     assert (o.x, o.y, o.yaw, o.vx, o.wz) == (1.0, 2.0, 0.5, 0.25, 0.1)
     assert recs.index(o) == 11  # in recording order, after the 11th scan
+
+
+# --- closing a cut file where it stands, cutting back to a checkpoint, retention by age and size ---
+
+
+def indexed(path) -> list[bytes]:
+    """The messages of a file read through its summary and indexes (mcap's own reader)."""
+    with open(path, "rb") as fh:
+        rd = make_reader(fh)
+        assert rd.get_summary() is not None
+        return [m.data for _s, _c, m in rd.iter_messages()]
+
+
+def test_close_in_place_keeps_every_whole_chunk_of_a_cut_file(tmp_path):
+    from peopleflow.io.recover import close_in_place
+
+    key = KEYS.scan("sick")
+    pays = scan_payloads("sick", 400)
+    w = CaptureWriter(tmp_path / "cap", chunk_size=40_000, attachments=[("site.toml", "application/toml", b"[site]\n")])
+    for i, p in enumerate(pays):
+        w.write(key, p, T0 + i, 0, bus_channel(key, "scan"))
+    w.flush()
+    flushed = w.path.stat().st_size
+    w.abandon()  # as a kill leaves it: no summary
+    src = tmp_path / "cap" / "capture.mcap"
+    whole = tmp_path / "whole.mcap"
+    shutil.copyfile(src, whole)
+    res = close_in_place(whole)
+    assert is_indexed(whole) and not res.truncated and res.messages == 400 and res.attachments == 1
+    assert indexed(whole) == pays
+    assert whole.stat().st_size > flushed  # appended, not rewritten
+    # cut at any byte: what is kept is a prefix of whole chunks, indexed
+    for cut in (flushed - 1, flushed * 2 // 3, flushed // 3, 300):
+        part = tmp_path / f"cut{cut}.mcap"
+        shutil.copyfile(src, part)
+        os.truncate(part, cut)
+        res = close_in_place(part)
+        assert is_indexed(part), cut
+        got = indexed(part)
+        assert got == pays[: len(got)] and res.truncated and res.messages == len(got)
+    head = tmp_path / "head.mcap"
+    head.write_bytes(src.read_bytes()[:12])  # killed as the file was created
+    assert close_in_place(head).empty
+
+
+def test_resume_at_a_checkpoint_cuts_the_set_back_to_exactly_it(tmp_path):
+    """What a restarted recorder does with its last checkpoint: files begun after it go, its file is
+    cut to its length and closed where it stands; the writer goes on in a new file."""
+    key = KEYS.scan("sick")
+    pays = scan_payloads("sick", 300)
+    w = CaptureWriter(tmp_path, rotate_s=1.0, chunk_size=20_000)
+    for i, p in enumerate(pays[:150]):  # 10 a second: files of 10
+        w.write(key, p, T0 + i * 100_000_000, 0, bus_channel(key, "scan"))
+    w.flush()
+    at = w.position
+    for i, p in enumerate(pays[150:175], start=150):  # after the checkpoint: a new file, then a kill
+        w.write(key, p, T0 + i * 100_000_000, 0, bus_channel(key, "scan"))
+    w.flush()
+    w.abandon()
+    assert at[0] == "capture-0014.mcap" and len(capture_set(tmp_path)) == 18
+    w = CaptureWriter(tmp_path, resume=True, resume_at=at)
+    assert [p.name for p in w.stats.discarded] == ["capture-0015.mcap", "capture-0016.mcap", "capture-0017.mcap"]
+    assert (tmp_path / at[0]).stat().st_size > at[1]  # closed where it stands: the summary appended
+    assert w.path.name == "capture-0015.mcap"
+    for i, p in enumerate(pays[150:], start=150):  # what came after the checkpoint, again
+        w.write(key, p, T0 + 10**12 + i, 0, bus_channel(key, "scan"))
+    w.close()
+    assert all(is_indexed(f) for f in capture_set(tmp_path))
+    assert [m.data for m in iter_raw(tmp_path)] == pays  # once each
+    # done twice it is the same (a restart killed before its first checkpoint)
+    w2 = CaptureWriter(tmp_path, resume=True, resume_at=("capture-0015.mcap", (tmp_path / "capture-0015.mcap").stat().st_size))
+    w2.close()
+    assert [m.data for m in iter_raw(tmp_path)] == pays
+
+
+def test_a_resumed_writer_closes_files_a_kill_left_open(tmp_path):
+    key = KEYS.scan("sick")
+    pays = scan_payloads("sick", 60, variants=3)
+    w = CaptureWriter(tmp_path, chunk_size=20_000)
+    for i, p in enumerate(pays[:30]):
+        w.write(key, p, T0 + i, 0, bus_channel(key, "scan"))
+    w.flush()
+    w.abandon()
+    assert not is_indexed(tmp_path / "capture.mcap")
+    with CaptureWriter(tmp_path, resume=True) as w:  # no checkpoint: the file is closed as it is
+        assert w.stats.closed_cut == [tmp_path / "capture.mcap"]
+        for i, p in enumerate(pays[30:]):
+            w.write(key, p, T0 + 100 + i, 0, bus_channel(key, "scan"))
+    assert all(is_indexed(f) for f in capture_set(tmp_path))
+    assert [m.data for m in iter_raw(tmp_path)] == pays
+
+
+def rotated_files(tmp_path, n, wall, **kw) -> CaptureWriter:
+    """A writer that has rotated into n files of one message each, the i-th written at wall time i days."""
+    key = KEYS.scan("sick")
+    pays = scan_payloads("sick", n, variants=2)
+    w = CaptureWriter(tmp_path, rotate_s=1.0, wall_clock=lambda: wall[0], **kw)
+    for i, p in enumerate(pays):
+        wall[0] = i * 86400.0
+        w.write(key, p, T0 + i * 1_000_000_000, 0, bus_channel(key, "scan"))
+        w.flush()
+        for f in capture_set(tmp_path):  # each closed file's last write, on the writer's wall clock
+            if f != w.path:
+                j = capture_index(f)
+                os.utime(f, (j * 86400.0, j * 86400.0))
+    return w
+
+
+def test_retention_by_age_deletes_the_old_rotated_files_never_the_current(tmp_path):
+    wall = [0.0]
+    now = [0.0]
+    w = rotated_files(tmp_path, 6, wall, retention_days=2.5, clock=lambda: now[0])
+    # at each rotation, files whose last write is more than 2.5 days old went
+    assert [f.name for f in capture_set(tmp_path)] == ["capture-0003.mcap", "capture-0004.mcap", "capture-0005.mcap"]
+    wall[0] = 30 * 86400.0  # a month later, and no rotation since: the next look (tick) finds them old
+    now[0] = 59.0
+    w.tick()
+    assert len(capture_set(tmp_path)) == 3  # not looked yet (once a minute)
+    now[0] = 61.0
+    w.tick()
+    assert [f.name for f in capture_set(tmp_path)] == ["capture-0005.mcap"]  # the one being written stays
+    w.close()
+    assert is_indexed(tmp_path / "capture-0005.mcap")
+
+
+def test_retention_by_size_deletes_the_oldest_until_the_set_fits(tmp_path):
+    wall = [0.0]
+    now = [0.0]
+    probe = rotated_files(tmp_path / "probe", 3, wall)
+    probe.close()
+    size = max(f.stat().st_size for f in capture_set(tmp_path / "probe"))  # one file of one scan
+    w = rotated_files(tmp_path / "cap", 8, wall, retention_gb=3.5 * size / 1e9, clock=lambda: now[0])
+    # at the last rotation the new file was empty: three closed files fitted beside it
+    names = [f.name for f in capture_set(tmp_path / "cap")]
+    assert names == ["capture-0004.mcap", "capture-0005.mcap", "capture-0006.mcap", "capture-0007.mcap"]
+    now[0] = 61.0  # the file being written has grown since: the next look makes room for it
+    w.tick()
+    names = [f.name for f in capture_set(tmp_path / "cap")]
+    assert names == ["capture-0005.mcap", "capture-0006.mcap", "capture-0007.mcap"]  # the newest that fit
+    assert sum(f.stat().st_size for f in capture_set(tmp_path / "cap")) <= 3.5 * size
+    assert [p.name for p in w.stats.removed] == [f"capture-{i:04d}.mcap".replace("capture-0000", "capture")
+                                                 for i in range(5)]
+    w.close()
+    # a limit below one file keeps only the one being written
+    w = rotated_files(tmp_path / "tiny", 3, wall, retention_gb=1e-9)
+    assert [f.name for f in capture_set(tmp_path / "tiny")] == ["capture-0002.mcap"]
+    w.close()

@@ -247,3 +247,168 @@ def test_tracks_and_detections_rows_come_from_good_messages_only(tmp_path):
     with capture_set(out)[0].open("rb") as f:
         recorded = [m.data for _, ch, m in make_reader(f).iter_messages() if ch.topic.startswith("pf/")]
     assert recorded == [payload for _, payload in batch]  # every payload, good or bad, as received
+
+
+# --- exactly once across restarts, and a full disk, without a bus ---
+
+T1 = 1_375_192_800_000_000_000
+
+
+class FakeContext:
+    """What Recorder uses of a ServiceContext, recording acks, states and reports."""
+
+    def __init__(self, site, resume: bool = False):
+        from types import SimpleNamespace
+
+        from peopleflow.bus import Keys
+
+        self.site = site
+        self.options = SimpleNamespace(fast=False, extra={"resume": resume}, graph="full")
+        self.keys = Keys(site.name)
+        self.counters: dict = {}
+        self.reports: list[str] = []
+        self.states: list[tuple[str, str]] = []
+        self.acked: dict[str, list[int]] = {}
+        self.state, self.message = "starting", ""
+
+    def count(self, name, n=1):
+        self.counters[name] = self.counters.get(name, 0) + n
+
+    def consumed(self, stream, seq):
+        self.acked.setdefault(stream, []).append(seq)
+
+    def flush_acks(self):
+        pass
+
+    def report(self, line):
+        self.reports.append(line)
+
+    def set_state(self, state, message=""):
+        self.state, self.message = state, message
+        self.states.append((state, message))
+
+
+def stream_of_messages(keys, n: int, t0: int = T1, source_seq0: int = 0):
+    """n frames of a hall: a scan, a detections and a tracks message each, an event every 10th."""
+    out = []
+    for i in range(n):
+        t = t0 + i * 40_000_000
+        scan = messages.make("scan", "sick", source_seq0 + i, t, sensor="sick", angle_min=-2.0, angle_increment=0.01,
+                             range_min=0.05, range_max=20.0, ranges=messages.f32_bytes([1.0, 2.0, 3.0]))
+        det = messages.make("detections", "fusion", source_seq0 + i, t, frame=i, detections=[{"x": 1.0, "y": 2.0 + i, "score": 0.9}])
+        trk = messages.make("tracks", "tracking", source_seq0 + i, t, frame=i, tracks=[
+            {"id": 1, "x": 1.0, "y": 2.0 + i, "vx": 0.5, "vy": 0.0, "heading": 0.0, "state": "walk"}], ended=[])
+        out += [(keys.scan("sick"), scan), (keys.detections, det), (keys.tracks, trk)]
+        if i % 10 == 0:
+            ev = messages.make("event", "events", source_seq0 + i // 10, t, track_id=1, event="enter", x=1.0, y=2.0,
+                               angle=0.5, portal="west")
+            out.append((keys.events("enter"), ev))
+    return [(k, messages.encode(m, check=False)) for k, m in out]
+
+
+def csv_rows_of_capture(out, mobile=False) -> dict[str, list[str]]:
+    from peopleflow.io.csv_outputs import TABLES
+
+    want: dict[str, list[str]] = {name: [] for name, *_ in TABLES.values()}
+    for _topic, msg, _log in read_capture(out, kinds=list(TABLES), report=None):
+        name, _h, _m, rows = TABLES[msg["kind"]]
+        want[name] += rows(msg, mobile)
+    return want
+
+
+def assert_csvs_match_capture(out):
+    for name, rows in csv_rows_of_capture(out).items():
+        assert (out / name).read_text().splitlines()[1:] == rows, name
+
+
+def test_a_restarted_recorder_records_what_is_redelivered_once(tmp_path):
+    from peopleflow.services.recorder import STATE_FILE, Recorder
+
+    site = load_site(write_site(tmp_path, "oncesite", recorder="flush_s = 1000.0"))
+    out = tmp_path / "out"
+    keys = FakeContext(site).keys
+    batch = stream_of_messages(keys, 100)
+    first = Recorder(FakeContext(site), out)
+    first.handle(batch[:150])
+    first._checkpoint()  # what a flush does every flush_s
+    first.handle(batch[150:250])  # after the checkpoint: partly on disk, partly not, when ...
+    first.writer.flush()
+    first.csv.flush()
+    first.writer.abandon()  # ... the recorder is SIGKILLed
+    assert (out / STATE_FILE).exists()
+
+    ctx = FakeContext(site, resume=True)
+    second = Recorder(ctx, out)
+    assert any("resuming after the checkpoint in capture.mcap" in r and "closed capture.mcap where the stop left it" in r
+               for r in ctx.reports), ctx.reports
+    # zenoh re-delivers what its caches still hold: everything since the start here
+    second.handle(batch[:300])
+    # tracking restarted meanwhile: a new incarnation counts its seq from 0 again, stamps go on
+    later = stream_of_messages(keys, 5, t0=T1 + 100 * 40_000_000)
+    renewed = [(k, p) for k, p in later if k == keys.tracks]
+    second.handle(batch[300:] + renewed)
+    second.close()
+    assert second.already == 150  # the messages of the checkpoint, not recorded again
+    assert all(is_indexed(f) for f in capture_set(out)), "the file the kill cut is closed where it stands"
+    recorded: dict[str, list[bytes]] = {}
+    for m in iter_raw_pf(out):
+        recorded.setdefault(m.topic, []).append(m.data)
+    for key in (keys.scan("sick"), keys.detections, keys.events("enter")):
+        assert recorded[key] == [p for k, p in batch if k == key], f"{key}: not every message exactly once"
+    assert recorded[keys.tracks] == [p for k, p in batch if k == keys.tracks] + [p for _k, p in renewed]
+    assert_csvs_match_capture(out)
+    assert len((out / "tracks.csv").read_text().splitlines()) == 1 + 100 + 5
+    # every message was acknowledged, recorded or not (a --fast producer must never wait on it)
+    assert ctx.acked["sensor/sick/scan"] == list(range(100))
+
+
+def iter_raw_pf(out):
+    from peopleflow.io.capture import iter_raw
+
+    return [m for m in iter_raw(out, report=None) if m.topic.startswith("pf/")]
+
+
+def test_a_full_disk_pauses_the_recording_and_it_resumes_when_space_returns(tmp_path, monkeypatch):
+    import errno
+
+    from peopleflow.io import mcap_writer
+    from peopleflow.services import recorder as rec_mod
+
+    site = load_site(write_site(tmp_path, "fullsite", recorder="flush_s = 1000.0\nchunk_mb = 0.01"))
+    out = tmp_path / "out"
+    ctx = FakeContext(site)
+    rec = rec_mod.Recorder(ctx, out)
+    batch = stream_of_messages(ctx.keys, 300)
+    rec.handle(batch[:200])
+    rec._checkpoint()
+    full = [True]
+    real_write = mcap_writer.McapFile._write
+
+    def write(self, data):
+        if full[0]:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_write(self, data)
+
+    monkeypatch.setattr(mcap_writer.McapFile, "_write", write)
+    rec.handle(batch[200:500])  # chunks of 10 kB fill: a write fails, the recorder pauses
+    assert rec.paused and ctx.state == "degraded" and "No space left on device" in ctx.message
+    assert sum("recording paused" in r for r in ctx.reports) == 1
+    rec._next_try = 0.0
+    rec.tick()  # still full: stays paused, says nothing more
+    assert rec.paused and sum("recording paused" in r for r in ctx.reports) == 1
+    rec.handle(batch[500:700])
+    full[0] = False  # space again
+    rec._next_try = 0.0
+    rec.tick()
+    assert not rec.paused and ctx.state == "running"
+    assert any("recording resumed in capture-0001.mcap" in r for r in ctx.reports), ctx.reports
+    rec.handle(batch[700:])
+    rec.close()
+    assert all(is_indexed(f) for f in capture_set(out))
+    recorded = [m.data for m in iter_raw_pf(out)]
+    want = [p for _k, p in batch[:200]] + [p for _k, p in batch[700:]]
+    assert recorded == want, "what was before the checkpoint and what came after the pause, once"
+    assert rec.not_recorded == len(batch) - len(want)
+    assert_csvs_match_capture(out)
+    assert ctx.acked["sensor/sick/scan"] == list(range(300)), "acknowledged all along"
+    assert "not recorded" in rec.summary() and str(rec.not_recorded) in rec.summary()

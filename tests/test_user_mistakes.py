@@ -242,8 +242,10 @@ def test_live_restart_budget_is_per_hour_of_running(monkeypatch):
     assert not sup.fatal, "live, the rest of the graph keeps running"
 
 
-def test_a_recorder_that_cannot_write_stops_the_run(posed_hall, tmp_path):
-    """The disk fills during the run: the recorder says so in one line, the run stops, non-zero."""
+def test_a_recorder_that_runs_out_of_space_pauses_and_the_run_goes_on(posed_hall, tmp_path):
+    """The disk fills during the run: the recorder says so in one line and stops writing, the
+    graph goes on (nothing waits on the recorder, even under --fast), and the run ends cleanly
+    with a summary that says how much was not recorded. (Space that returns is tests/test_disk_full.py.)"""
     mnt = tmp_path / "small"
     mnt.mkdir()
     r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=600k", "tmpfs", str(mnt)], capture_output=True)
@@ -253,9 +255,11 @@ def test_a_recorder_that_cannot_write_stops_the_run(posed_hall, tmp_path):
         r = peopleflow("run", str(posed_hall), "--out", str(mnt / "out"), "--fast", timeout=60)
     finally:
         subprocess.run(["umount", str(mnt)], check=False)
-    assert r.returncode == 1, r.stderr[-2000:]
-    assert "No space left on device" in r.stderr
-    assert "giving up on service recorder" in r.stderr
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stderr.count("No space left on device") >= 1
+    assert r.stderr.count("recording paused") == 1
+    assert "messages not recorded" in r.stderr and "not_recorded=" in r.stderr
+    assert "giving up" not in r.stderr
     assert "Traceback" not in r.stderr
 
 

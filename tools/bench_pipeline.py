@@ -64,7 +64,7 @@ def fast_run(site: Path, out: Path, seconds: float) -> None:
     # CPU: all of it from the kernel (the run and every process it waited for), each
     # service's own from the run summary (its last status), the rest is the supervisor's
     total = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    per_service = {m.group(1): float(m.group(2)) for m in re.finditer(r"^ +(\S+) +exit=.*?cpu_s=([0-9.]+)", err, re.M)}
+    per_service = {m.group(1): float(m.group(2)) for m in re.finditer(r"^  (\S+) +\S.*?restarts=\d+ .*?cpu_s=([0-9.]+)", err, re.M)}
     per_service["run"] = max(0.0, total - sum(per_service.values()))
     frames = seconds * 25.0  # reference frames (the hall's SICK at 25 Hz)
     print(f"CPU: {total:.1f} s in all = {total / frames * 1e3:.2f} ms per reference frame; " + ", ".join(

@@ -126,6 +126,8 @@ class RecorderConfig:
     rotate_mb: float = 1024.0
     rotate_s: float = 3600.0
     retention_files: int = 0  # 0 keeps all
+    retention_days: float = 0.0  # delete files older than this (by their last write); 0 keeps all
+    retention_gb: float = 0.0  # keep the capture set within this size, oldest files first; 0: no limit
     zstd_level: int | None = None  # None: 1 with --fast, 3 otherwise
     chunk_mb: float = 1.0
     fsync: bool = False

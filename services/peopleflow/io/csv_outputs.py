@@ -12,13 +12,16 @@ only where the stamp has one (`1375192800041`, `1375192800041.5`). Lengths are
 written to 0.1 mm, speeds to 0.1 mm/s, angles to 1e-4 rad, scores to 1e-4.
 
 The recorder writes these live (one `CsvOutputs.write(msg)` per message,
-flushed with the capture); `peopleflow export` rewrites them from a capture.
+flushed with the capture, `lengths()` saved with each checkpoint); a restarted
+recorder appends after cutting each file back to its checkpoint length, so the
+rows match the capture, once each; `peopleflow export` rewrites them from a capture.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable
+import os
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any, NotRequired, TextIO, TypedDict
 
@@ -169,30 +172,38 @@ class CsvOutputs:
 
     All files are created with their header at once (a run with no people
     still has them). `append=True` (a restarted recorder) continues files whose
-    header matches. `write(msg)` dispatches by `msg["kind"]`, ignores other
-    kinds, returns the rows written and raises KeyError / TypeError /
-    ValueError for a message missing fields (the caller counts it).
+    header matches: first cut to `lengths[kind]` bytes when given (the
+    checkpoint the capture was cut back to: rows written after it come again),
+    and always to a whole last line (a kill can cut a row in the middle).
+    `write(msg)` dispatches by `msg["kind"]`, ignores other kinds, returns the
+    rows written and raises KeyError / TypeError / ValueError for a message
+    missing fields (the caller counts it).
     """
 
     def __init__(self, folder: str | Path, mobile: bool = False, append: bool = False,
-                 kinds: Iterable[str] = tuple(TABLES)):
+                 kinds: Iterable[str] = tuple(TABLES), lengths: Mapping[str, int] | None = None):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.mobile = mobile
         self.rows: dict[str, int] = {}
         self._files: dict[str, TextIO] = {}
-        for kind in kinds:
-            name = TABLES[kind][0]
-            header = header_of(kind, mobile)
-            path = self.folder / name
-            mode = "w"
-            if append and path.exists() and _first_line(path) == ",".join(header):
-                mode = "a"
-            fh = open(path, mode, newline="", encoding="utf-8")
-            if mode == "w":
-                fh.write(",".join(header) + "\n")
-            self._files[kind] = fh
-            self.rows[kind] = 0
+        try:
+            for kind in kinds:
+                name = TABLES[kind][0]
+                header = ",".join(header_of(kind, mobile))
+                path = self.folder / name
+                mode = "w"
+                if append and path.exists() and path.stat().st_size > len(header) and _first_line(path) == header:
+                    _cut(path, (lengths or {}).get(kind), len(header) + 1)
+                    mode = "a"
+                fh = open(path, mode, newline="", encoding="utf-8")
+                self._files[kind] = fh
+                self.rows[kind] = 0
+                if mode == "w":
+                    fh.write(header + "\n")
+        except OSError:
+            self.discard()
+            raise
 
     def paths(self) -> dict[str, Path]:
         return {k: self.folder / TABLES[k][0] for k in self._files}
@@ -212,9 +223,24 @@ class CsvOutputs:
         for fh in self._files.values():
             fh.flush()
 
+    def lengths(self) -> dict[str, int]:
+        """Flush, then each file's length in bytes: what a checkpoint records."""
+        self.flush()
+        return {kind: os.fstat(fh.fileno()).st_size for kind, fh in self._files.items()}
+
     def close(self) -> None:
         for fh in self._files.values():
             fh.close()
+        self._files.clear()
+
+    def discard(self) -> None:
+        """Close after a write failed (disk full), dropping what is still buffered: the files are
+        cut back to a checkpoint before they are used again."""
+        for fh in self._files.values():
+            try:
+                fh.close()  # closes the OS file even when its last flush fails
+            except OSError:
+                pass
         self._files.clear()
 
     def __enter__(self) -> CsvOutputs:
@@ -222,6 +248,25 @@ class CsvOutputs:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _cut(path: Path, length: int | None, least: int) -> None:
+    """Cut a CSV file to `length` bytes (when longer), then back to its last whole line (never
+    into the header, `least` bytes)."""
+    size = path.stat().st_size
+    if length is not None and size > max(length, least):
+        os.truncate(path, max(length, least))
+        size = max(length, least)
+    if size <= least:
+        return
+    with open(path, "rb") as fh:
+        back = min(size - least, 1 << 16)
+        fh.seek(size - back)
+        tail = fh.read(back)
+    if tail.endswith(b"\n"):
+        return
+    nl = tail.rfind(b"\n")
+    os.truncate(path, size - back + nl + 1 if nl >= 0 else least)
 
 
 def _first_line(path: Path) -> str:

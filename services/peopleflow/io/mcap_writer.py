@@ -13,8 +13,14 @@ by size and by time into a folder of closed, indexed files:
     capture.mcap, capture-0001.mcap, capture-0002.mcap, ...
 
 The first file keeps the contract's name `capture.mcap`; `capture_files()` in
-`io/capture.py` lists a folder in recording order. With `retention_files = N`
-only the newest N files are kept.
+`io/capture.py` lists a folder in recording order. Retention deletes the oldest
+files first, never the one being written: beyond `retention_files` files,
+older than `retention_days`, or beyond `retention_gb` in all.
+
+A restarted recorder resumes from a checkpoint (`position` after a flush):
+`roll_back` cuts the set back to exactly it and the file a kill left without a
+summary is closed where it stands (recover.close_in_place), so the set stays
+valid and indexed and what is recorded again after the checkpoint is there once.
 
 Records: schema and channel records are written to the data section outside
 chunks, right when a channel first appears, so a file cut inside a chunk still
@@ -84,6 +90,7 @@ _MSG_FIXED = 2 + 4 + 8 + 8
 _IDX_HDR = struct.Struct("<BQHI")  # opcode, record length, channel, records length
 _LITTLE = sys.byteorder == "little"
 SIZE_CHECK_BYTES = 64 * 1024
+RETENTION_CHECK_S = 60.0  # retention by age and size between rotations
 
 
 @dataclass(frozen=True)
@@ -334,21 +341,6 @@ class McapFile:
         self._wait()
         if self._pool is not None:
             self._pool.shutdown()
-        rb = RecordBuilder()
-        DataEnd(data_section_crc=0).write(rb)
-        self._write(rb.end())
-        summary_start = self._pos
-        sb = RecordBuilder()
-        offsets: list[SummaryOffset] = []
-
-        def group(opcode: Opcode, records: list) -> None:
-            if not records:
-                return
-            start = sb.count
-            for r in records:
-                r.write(sb)
-            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start, group_length=sb.count - start))
-
         stats = Statistics(
             message_count=self.message_count,
             schema_count=len(self._schemas),
@@ -360,22 +352,34 @@ class McapFile:
             message_end_time=self.end_time,
             channel_message_counts=dict(self._counts),
         )
-        group(Opcode.SCHEMA, self._schemas)
-        group(Opcode.CHANNEL, self._channels)
-        group(Opcode.STATISTICS, [stats])
-        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
-        group(Opcode.ATTACHMENT_INDEX, self._attachment_indexes)
-        group(Opcode.METADATA_INDEX, self._metadata_indexes)
-        summary_offset_start = summary_start + sb.count
-        for o in offsets:
-            o.write(sb)
-        summary = sb.end()
-        crc = zlib.crc32(summary)
-        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start), crc)
-        fb = RecordBuilder()
-        Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc).write(fb)
-        self._write(summary + fb.end() + MCAP0_MAGIC)
+        self._write(summary_tail(self._pos, self._schemas, self._channels, stats, self._chunk_indexes,
+                                 self._attachment_indexes, self._metadata_indexes))
         self._fh.close()
+        self.closed = True
+
+    @property
+    def written(self) -> int:
+        """Bytes in the OS file; exact right after flush() (nothing queued then)."""
+        return self._pos
+
+    def discard(self) -> None:
+        """After a write failed (disk full): let queued writes finish or fail, close the OS file,
+        report nothing. What is in the file past the last flush is then undefined (a chunk may be
+        half written); the caller cuts it back to a flush point (`roll_back`)."""
+        if self.closed:
+            return
+        self._chunk, self._index = bytearray(), {}
+        while self._jobs:
+            try:
+                self._jobs.popleft().result()
+            except OSError:
+                pass
+        if self._pool is not None:
+            self._pool.shutdown()
+        try:
+            self._fh.close()
+        except OSError:
+            pass
         self.closed = True
 
     def abandon(self) -> None:
@@ -387,6 +391,44 @@ class McapFile:
                 self._pool.shutdown()
             self._fh.close()
             self.closed = True
+
+
+def summary_tail(data_end: int, schemas: list[Schema], channels: list[Channel], stats: Statistics,
+                 chunk_indexes: list[ChunkIndex], attachment_indexes: list[AttachmentIndex],
+                 metadata_indexes: list[MetadataIndex]) -> bytes:
+    """What closes a file whose data section ends at byte `data_end`: data end record, summary
+    (schemas, channels, statistics, indexes, summary offsets), footer and magic. Shared by
+    McapFile.close and recover.close_in_place, which closes a cut file where it stands."""
+    rb = RecordBuilder()
+    DataEnd(data_section_crc=0).write(rb)
+    head = rb.end()
+    summary_start = data_end + len(head)
+    sb = RecordBuilder()
+    offsets: list[SummaryOffset] = []
+
+    def group(opcode: Opcode, records: list) -> None:
+        if not records:
+            return
+        start = sb.count
+        for r in records:
+            r.write(sb)
+        offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start, group_length=sb.count - start))
+
+    group(Opcode.SCHEMA, schemas)
+    group(Opcode.CHANNEL, channels)
+    group(Opcode.STATISTICS, [stats])
+    group(Opcode.CHUNK_INDEX, chunk_indexes)
+    group(Opcode.ATTACHMENT_INDEX, attachment_indexes)
+    group(Opcode.METADATA_INDEX, metadata_indexes)
+    summary_offset_start = summary_start + sb.count
+    for o in offsets:
+        o.write(sb)
+    summary = sb.end()
+    crc = zlib.crc32(summary)
+    crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start), crc)
+    fb = RecordBuilder()
+    Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc).write(fb)
+    return head + summary + fb.end() + MCAP0_MAGIC
 
 
 # --- file names of a capture set ---
@@ -417,6 +459,52 @@ def capture_set(folder: Path, base: str = BASE_NAME) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
+def _is_indexed(path: Path) -> bool:
+    from .recover import is_indexed  # recover builds on this module
+
+    return is_indexed(path)
+
+
+def _close_in_place(path: Path) -> bool:
+    """Close a file cut by a kill where it stands; False when it held nothing and was removed."""
+    from .recover import close_in_place
+
+    if close_in_place(path).empty:
+        path.unlink(missing_ok=True)  # created and killed before its header was written
+        return False
+    return True
+
+
+def roll_back(folder: str | Path, at: tuple[str, int], base: str = BASE_NAME) -> tuple[list[Path], Path | None]:
+    """Cut a capture set back to a checkpoint `at` = (file name, bytes) (CaptureWriter.position
+    after a flush): files begun after that file are removed (returned), that file is cut to that
+    length (a record boundary: the flush wrote whole chunks) and closed where it stands.
+
+    What the set then holds is exactly what the checkpoint describes, which is what lets a
+    restarted recorder record again, once, what came after it. Idempotent. A file the
+    checkpoint names that is gone (retention) leaves only the removal of later ones to do.
+    Returns the files removed and the file closed where it stands (None: it was whole)."""
+    folder = Path(folder)
+    name, length = at
+    idx = capture_index(folder / name, base)
+    if idx is None:
+        return [], None
+    removed = []
+    for p in capture_set(folder, base):
+        i = capture_index(p, base)
+        if i is not None and i > idx:
+            p.unlink(missing_ok=True)  # opened after the checkpoint: holds nothing it counts
+            removed.append(p)
+    path = folder / name
+    closed = None
+    if path.is_file():
+        if path.stat().st_size > length:
+            os.truncate(path, length)
+        if not _is_indexed(path):
+            closed = path if _close_in_place(path) else None
+    return removed, closed
+
+
 @dataclass
 class WriterStats:
     messages: int = 0
@@ -425,6 +513,8 @@ class WriterStats:
     flushes: int = 0
     removed: list[Path] = field(default_factory=list)  # deleted by retention
     moved: list[Path] = field(default_factory=list)  # an earlier capture moved aside on start
+    discarded: list[Path] = field(default_factory=list)  # begun after the checkpoint resumed from (resume_at)
+    closed_cut: list[Path] = field(default_factory=list)  # files cut by a kill, closed on resume
 
 
 class CaptureWriter:
@@ -442,9 +532,22 @@ class CaptureWriter:
     `resume=False` starts a new capture: files of an earlier capture with the
     same base name in the folder are moved into a subfolder
     `<base>-earlier-<time of its last file>/` (reported in stats.moved), never deleted.
-    `resume=True` (a restarted recorder) keeps them and continues numbering.
+    `resume=True` (a restarted recorder) keeps them and continues numbering
+    in a new file; with `resume_at=(file name, bytes)`, the `position` of a
+    checkpoint, the set is first cut back to exactly that point (`roll_back`:
+    files begun after it removed, that file cut to that length), so a
+    restarted recorder that records again what came after the checkpoint
+    holds it once. Files of the set left without a summary by a kill are
+    closed where they stand (recover.close_in_place), so the set stays indexed.
     `flush()` returns once the data is written to the OS (`fsync=True` also
     syncs it to disk, for power loss, at some cost every flush).
+
+    Retention, applied at each new file and every RETENTION_CHECK_S: at most
+    `retention_files` files, none older than `retention_days` (by its last
+    write, against `wall_clock`), at most `retention_gb` in all (the file
+    being written counts, and is never deleted); oldest first, 0 = no limit.
+    `clock` times the flushes (monotonic: a step of the wall clock must not
+    stop them); `wall_clock` ages files, as their modification times do.
     """
 
     def __init__(
@@ -456,14 +559,18 @@ class CaptureWriter:
         rotate_mb: float = 1024.0,
         rotate_s: float = 3600.0,
         retention_files: int = 0,
+        retention_days: float = 0.0,
+        retention_gb: float = 0.0,
         chunk_size: int = 1 << 20,
         compression_level: int = 3,
         resume: bool = False,
+        resume_at: tuple[str, int] | None = None,
         fsync: bool = False,
         metadata: dict[str, str] | None = None,
         attachments: list[tuple[str, str, bytes]] | None = None,
         on_new_file: Callable[[CaptureWriter], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
         threaded: bool = True,
     ):
         self.folder = Path(folder)
@@ -473,6 +580,9 @@ class CaptureWriter:
         self.rotate_bytes = int(rotate_mb * 1e6) if rotate_mb and rotate_mb > 0 else 0
         self.rotate_ns = int(rotate_s * 1e9) if rotate_s and rotate_s > 0 else 0
         self.retention_files = int(retention_files)
+        self.retention_s = float(retention_days) * 86400.0 if retention_days and retention_days > 0 else 0.0
+        self.retention_bytes = int(retention_gb * 1e9) if retention_gb and retention_gb > 0 else 0
+        self._wall_clock = wall_clock
         self.chunk_size = int(chunk_size)
         self.compression_level = int(compression_level)
         self.fsync = fsync
@@ -490,12 +600,26 @@ class CaptureWriter:
         self._last_log = 0
         self._unchecked = 0  # input bytes since the last look at the file size
         self._last_flush = clock()
+        self._last_retention = self._last_flush
         self.files: list[Path] = []  # every file this writer created, in order (some may be deleted by retention)
 
-        existing = capture_set(self.folder, base)
         if resume:
+            if resume_at is not None:
+                removed, closed = roll_back(self.folder, resume_at, base)
+                self.stats.discarded += removed
+                if closed is not None:
+                    self.stats.closed_cut.append(closed)
+            for p in capture_set(self.folder, base):
+                if not _is_indexed(p):
+                    try:
+                        if _close_in_place(p):
+                            self.stats.closed_cut.append(p)
+                    except ValueError:  # not an MCAP file (CaptureError): not ours to touch
+                        pass
+            existing = capture_set(self.folder, base)
             self._next_index = (capture_index(existing[-1], base) + 1) if existing else 0
         else:
+            existing = capture_set(self.folder, base)
             if existing:
                 # Never delete a capture on start: move it aside (a restart that was not flagged
                 # as one must not cost the data so far); `peopleflow export` can still read it.
@@ -519,6 +643,12 @@ class CaptureWriter:
         assert self._file is not None
         return self._file.path
 
+    @property
+    def position(self) -> tuple[str, int]:
+        """(file name, bytes) of the current file: after flush(), a point `resume_at` can cut back to."""
+        assert self._file is not None
+        return self._file.path.name, self._file.written
+
     def _open(self) -> None:
         path = self.folder / capture_name(self.base, self._next_index)
         self._next_index += 1
@@ -538,12 +668,41 @@ class CaptureWriter:
             self.on_new_file(self)
 
     def _enforce_retention(self) -> None:
-        if self.retention_files <= 0:
+        if not (self.retention_files > 0 or self.retention_s > 0 or self.retention_bytes > 0):
             return
-        files = capture_set(self.folder, self.base)
+        self._last_retention = self._clock()
         current = self._file.path if self._file else None
-        for p in files[: max(0, len(files) - self.retention_files)]:
-            if p != current:
+        files = capture_set(self.folder, self.base)  # oldest first
+        sizes: dict[Path, int] = {}
+        mtimes: dict[Path, float] = {}
+        for p in files:
+            try:
+                st = p.stat()
+            except FileNotFoundError:  # removed from under us: not ours to count
+                continue
+            sizes[p], mtimes[p] = st.st_size, st.st_mtime
+        if current is not None and self._file is not None:
+            sizes[current] = max(sizes.get(current, 0), self._file.size)
+        files = [p for p in files if p in sizes]
+        doomed: list[Path] = []
+        if self.retention_files > 0:
+            doomed += files[: max(0, len(files) - self.retention_files)]
+        if self.retention_s > 0:
+            limit = self._wall_clock() - self.retention_s
+            for p in files:  # the oldest run of old files: a file written since stops it (no holes)
+                if mtimes[p] >= limit:
+                    break
+                doomed.append(p)
+        if self.retention_bytes > 0:
+            total = sum(sizes[p] for p in files if p not in doomed)
+            for p in files:  # the oldest go first until the rest fits
+                if total <= self.retention_bytes:
+                    break
+                if p not in doomed and p != current:
+                    doomed.append(p)
+                    total -= sizes[p]
+        for p in files:  # in recording order, so a reader never sees a hole in the middle
+            if p in doomed and p != current:
                 p.unlink(missing_ok=True)
                 self.stats.removed.append(p)
 
@@ -611,8 +770,13 @@ class CaptureWriter:
         return f.size >= self.rotate_bytes
 
     def tick(self, now: float | None = None) -> bool:
-        """Flush if `flush_s` has passed since the last flush; True if it flushed."""
+        """Flush if `flush_s` has passed since the last flush; True if it flushed. Retention by
+        age and size also runs here now and then: a capture that never rotates (a quiet site)
+        still ages, and the file being written still grows."""
         now = self._clock() if now is None else now
+        if (self.retention_s or self.retention_bytes) and now - self._last_retention >= RETENTION_CHECK_S:
+            self._enforce_retention()
+            self._last_retention = now
         if now - self._last_flush >= self.flush_s:
             self.flush(now)
             return True
@@ -632,6 +796,12 @@ class CaptureWriter:
         """Stop without writing a summary, as a crash would (for tests)."""
         if self._file is not None and not self._file.closed:
             self._file.abandon()
+
+    def discard(self) -> None:
+        """Stop after a write failed (disk full): nothing more is written, not even a summary.
+        The caller cuts the set back to its last checkpoint (`roll_back`)."""
+        if self._file is not None:
+            self._file.discard()
 
     def __enter__(self) -> CaptureWriter:
         return self

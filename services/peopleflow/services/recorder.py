@@ -23,18 +23,49 @@ DRAIN_MAX_S after the last end); on SIGTERM / SIGINT it drains the same way.
 Then it closes the current file (summary and indexes) and the CSVs.
 
 Options: `ctx.options.out_dir` (default: the current folder); `extra["resume"]`
-= True for a restarted recorder (continue the capture numbering and append to
-the CSVs instead of starting over; without it an earlier capture in the folder
-is moved aside into capture-earlier-<time>/, never deleted, and the CSVs start
-over). Site `[recorder]`: flush_s, rotate_mb,
-rotate_s, retention_files (config.RecorderConfig), and the raw keys
+= True for a restarted recorder (see "Exactly once" below; without it an
+earlier capture in the folder is moved aside into capture-earlier-<time>/,
+never deleted, and the CSVs start over). Site `[recorder]`: flush_s, rotate_mb,
+rotate_s, retention_files, retention_days, retention_gb (config.RecorderConfig), and the raw keys
 `zstd_level` (default 1 with --fast, 3 otherwise), `chunk_mb` (1),
 `foxglove` (true), `foxglove_scan_hz` (5; 0 = every scan), `fsync` (false).
+
+Exactly once. With every flush (and at each new file) the recorder saves a
+checkpoint, `recorder-state.json` beside the capture: the capture file and its
+length, each CSV's length, and per key the `seq` of the last message recorded
+and the latest `stamp_ns` recorded. A restarted recorder cuts the capture set
+and the CSVs back to exactly that point (mcap_writer.roll_back, CsvOutputs
+lengths), closes the file the kill left without a summary where it stands, and
+goes on in a new file. Whatever zenoh then re-delivers (the reliable
+publishers' recovery caches hold their last 1,024 samples, and a new
+subscriber may be sent all of them) is recorded only if it is not in the
+capture already: a message is already recorded when its seq is not past the
+key's last one and its stamp is not past the latest one. A producer that
+restarts counts its seq from 0 again (services/base.py `consumed`) but its
+stamps go on from its clock: a new incarnation, recorded. (A replayer started
+over from the start of its log sends the same scans, same seqs and stamps,
+again: those are the same messages and are recorded once.) Messages without
+an envelope cannot be told apart and are recorded as they come. What came
+after the checkpoint and is not re-delivered is lost: at most the flush
+interval plus the time the restart took.
+
+Disk full. When a write fails for lack of space (ENOSPC, EDQUOT) the recorder
+does not end the run: it cuts the capture and the CSVs back to the last
+checkpoint, stops writing (status state `degraded`, the message says why and
+how much is not recorded; one line on stderr), and goes on consuming and acknowledging, so the graph and --fast flow
+control go on, counting what it does not record (`not_recorded`, also what was
+cut back). Every SPACE_RETRY_S it looks for space again and, when there is,
+resumes as a restarted recorder would, in a new capture file. Any other write
+error still ends the run (a recorder that cannot write keeps nothing).
 """
 
 from __future__ import annotations
 
 import asyncio
+import errno
+import json
+import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,9 +73,9 @@ from typing import Any
 
 from .. import graph, messages
 from ..errors import UserError
-from ..io.csv_outputs import ROW_DECODERS, CsvOutputs
+from ..io.csv_outputs import ROW_DECODERS, TABLES, CsvOutputs
 from ..io.foxglove import FoxgloveMirror
-from ..io.mcap_writer import CaptureWriter, ChannelSpec, bus_channel
+from ..io.mcap_writer import CaptureWriter, ChannelSpec, bus_channel, roll_back
 from .base import ServiceContext
 
 DRAIN_QUIET_S = 0.2  # two of the reliable publishers' heartbeats (bus.HEARTBEAT_S): time to recover a lost last sample
@@ -53,6 +84,11 @@ TICK_S = 0.1  # flush check when no message arrives
 COUNTER_EVERY = 256
 ACK_EARLY = 64  # acks in one batch that make the recorder publish them at once
 CONTROL_KINDS = ("status", "flow")  # traffic that does not count as data when draining
+STATE_FILE = "recorder-state.json"
+STATE_VERSION = 1
+SPACE_RETRY_S = 3.0  # while paused for lack of space: how often to look again
+NO_SPACE = frozenset({errno.ENOSPC, errno.EDQUOT})
+NEVER = -(1 << 63)  # the stamp cursor of a key nothing was recorded on
 
 _SENSOR_KINDS = {"scan": "scan", "odom": "odometry", "foreground": "foreground", "background": "background"}
 _TOP_KINDS = {"detections": "detections", "tracks": "tracks", "calibration": "calibration",
@@ -74,7 +110,36 @@ class _Key:
     kind: str | None
     spec: ChannelSpec
     stream: str | None  # gated stream to acknowledge, if the recorder is one of its consumers
+    seq: int = -1  # cursor: seq of the last message recorded on this key ...
+    stamp: int = NEVER  # ... and the latest stamp_ns recorded on it
     reported: bool = False
+
+
+def load_state(path: Path) -> dict[str, Any] | None:
+    """The checkpoint a restarted recorder resumes from; None when there is none (or it is unreadable)."""
+    try:
+        state = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    ok = (isinstance(state, dict) and state.get("v") == STATE_VERSION and isinstance(state.get("file"), str)
+          and isinstance(state.get("bytes"), int) and isinstance(state.get("csv"), dict)
+          and isinstance(state.get("cursors"), dict))
+    return state if ok else None
+
+
+def save_state(path: Path, state: dict[str, Any], fsync: bool = False) -> None:
+    """Replace the checkpoint whole (a kill mid-write leaves the previous one, which still holds)."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(state, fh, separators=(",", ":"))
+            if fsync:
+                fh.flush()
+                os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 class Recorder:
@@ -83,12 +148,15 @@ class Recorder:
     def __init__(self, ctx: ServiceContext, out_dir: Path):
         self.ctx = ctx
         site = ctx.site
+        self.out_dir = out_dir
         self.mode = getattr(ctx.options, "graph", "full")
         cfg = site.recorder
         fast = bool(ctx.options.fast)
         resume = bool(ctx.options.extra.get("resume", False))
         self.prefix = ctx.keys.root + "/"
         self._keys: dict[str, _Key] = {}
+        self.mobile = site.reference.mobile
+        self.fsync = cfg.fsync
         self.mirror: FoxgloveMirror | None = None
         if cfg.foxglove:
             poses = {s.id: (s.pose.x, s.pose.y, s.pose.yaw) for s in site.sensors if s.pose is not None}
@@ -98,32 +166,207 @@ class Recorder:
             attachments.append(("site.toml", "application/toml", Path(site.path).read_bytes()))
         if site.calibration_file is not None and Path(site.calibration_file).is_file():
             attachments.append(("calibration.json", "application/json", Path(site.calibration_file).read_bytes()))
-        self.writer = CaptureWriter(
-            out_dir,
+        self.chunk_size = max(4096, int(cfg.chunk_mb * (1 << 20)))
+        self._writer_args: dict[str, Any] = dict(
             flush_s=cfg.flush_s,
             rotate_mb=cfg.rotate_mb,
             rotate_s=cfg.rotate_s,
             retention_files=cfg.retention_files,
-            chunk_size=max(4096, int(cfg.chunk_mb * (1 << 20))),
+            retention_days=cfg.retention_days,
+            retention_gb=cfg.retention_gb,
+            chunk_size=self.chunk_size,
             compression_level=max(-7, min(22, (1 if fast else 3) if cfg.zstd_level is None else cfg.zstd_level)),
-            resume=resume,
             fsync=cfg.fsync,
             metadata={"site": site.name, "graph": self.mode, "fast": str(fast).lower()},
             attachments=attachments,
-            on_new_file=self.mirror.on_new_file if self.mirror else None,
+            on_new_file=self._on_new_file,
         )
-        if self.writer.stats.moved:
-            ctx.report(f"recorder: an earlier capture in {out_dir} ({len(self.writer.stats.moved)} files) "
-                       f"was moved to {self.writer.stats.moved[0].parent}")
-        self.csv = CsvOutputs(out_dir, mobile=site.reference.mobile, append=resume)
-        self.producers = set(graph.producers(site, self.mode))
+        self.state_path = out_dir / STATE_FILE
+        saved = load_state(self.state_path) if resume else None
+        if not resume:
+            self.state_path.unlink(missing_ok=True)  # it described an earlier capture, moved aside below
+        elif saved is None and self.state_path.exists():
+            ctx.report(f"recorder: {self.state_path} unreadable; going on without it (re-delivered messages may be recorded twice)")
+        self._saved = saved  # the last checkpoint on disk: what a restart or a pause cuts back to
+        self._cursors: dict[str, tuple[int, int]] = {}  # of keys not seen yet by this process
+        self.messages = 0  # recorded (all incarnations: carried in the checkpoint)
+        self.already = 0  # re-delivered messages that were in the capture already, not recorded again
+        self.not_recorded = 0  # not written for lack of space, or cut back to a checkpoint
+        self._rows_before: dict[str, int] = {}  # CSV rows of the files before this CsvOutputs
         self.ended: set[str] = set()
+        if saved is not None:
+            self._restore(saved)
+            self.already = int(saved.get("already", 0))
+            self.not_recorded = int(saved.get("not_recorded", 0))
+            self.ended = {str(e) for e in saved.get("ended", [])}
+        self.producers = set(graph.producers(site, self.mode))
         self.all_ended_at: float | None = None
+        if self.producers and self.producers <= self.ended:
+            self.all_ended_at = time.monotonic()  # every end marker was recorded before the restart
         self.last_data = time.monotonic()
-        self.messages = 0
         self.bad = 0
         self._last_log = 0
         self._unflushed_acks = 0
+        self.writer: CaptureWriter | None = None
+        self.csv: CsvOutputs | None = None
+        self._files_before = self._bytes_before = 0  # of the writers before a pause (this process)
+        self.paused_since: float | None = None
+        self.paused_s = 0.0
+        self._pause_reason = ""
+        self._next_try = 0.0
+        try:
+            self._start(resume)
+        except OSError as e:
+            if e.errno not in NO_SPACE:
+                raise
+            self._pause(e)
+
+    # --- checkpoints, restarts and pauses ---
+
+    def _restore(self, saved: dict[str, Any]) -> None:
+        """Counters and cursors as the checkpoint has them (what the capture on disk holds)."""
+        self.messages = int(saved.get("messages", 0))
+        self._rows_before = {k: int(v) for k, v in saved.get("rows", {}).items()}
+        cursors = {t: (int(c[0]), int(c[1])) for t, c in saved.get("cursors", {}).items()}
+        for topic, k in self._keys.items():
+            k.seq, k.stamp = cursors.pop(topic, (-1, NEVER))
+        self._cursors = cursors
+
+    def _start(self, resume: bool, restart: bool = True) -> None:
+        """Open the capture and the CSVs; resuming, first cut both back to the last checkpoint
+        (`restart`: after this process started, rather than after a pause, said in one line)."""
+        saved = self._saved if resume else None
+        at = (saved["file"], saved["bytes"]) if saved is not None else None
+        self.writer = CaptureWriter(self.out_dir, resume=resume, resume_at=at, **self._writer_args)
+        st = self.writer.stats
+        if st.moved:
+            self.ctx.report(f"recorder: an earlier capture in {self.out_dir} ({len(st.moved)} files) "
+                            f"was moved to {st.moved[0].parent}")
+        if at is not None and restart:
+            cut = f"; closed {', '.join(p.name for p in st.closed_cut)} where the stop left it" if st.closed_cut else ""
+            if st.discarded:
+                cut += f"; removed {', '.join(p.name for p in st.discarded)} (begun after the checkpoint)"
+            self.ctx.report(f"recorder: resuming after the checkpoint in {at[0]} ({self.messages} messages){cut}; "
+                            f"new file {self.writer.path.name}")
+        lengths = {k: int(v) for k, v in saved["csv"].items()} if saved is not None else None
+        self.csv = CsvOutputs(self.out_dir, mobile=self.mobile, append=resume, lengths=lengths)
+        self._checkpoint()
+
+    def _on_new_file(self, writer: CaptureWriter) -> None:
+        if self.mirror is not None:
+            self.mirror.on_new_file(writer)
+        if writer is self.writer and self.csv is not None:
+            # A rotation: the checkpoint moves to the new file, so a restart never cuts into a
+            # file that was closed whole.
+            self._checkpoint()
+
+    def rows(self) -> dict[str, int]:
+        """CSV rows per kind, over every incarnation (what the files hold)."""
+        now = self.csv.rows if self.csv is not None else {}
+        return {k: self._rows_before.get(k, 0) + now.get(k, 0) for k in TABLES}
+
+    def _checkpoint(self) -> None:
+        """Flush the capture and the CSVs and save where they stand (what a restart resumes from)."""
+        assert self.writer is not None
+        self.writer.flush()
+        self._save_checkpoint()
+
+    def _save_checkpoint(self) -> None:
+        """The checkpoint of a capture just flushed (the CSVs are flushed here)."""
+        assert self.writer is not None and self.csv is not None
+        lengths = self.csv.lengths()
+        name, size = self.writer.position
+        cursors = {t: list(c) for t, c in self._cursors.items()}
+        cursors.update({k.topic: [k.seq, k.stamp] for k in self._keys.values() if k.stamp != NEVER or k.seq >= 0})
+        state = {"v": STATE_VERSION, "file": name, "bytes": size, "csv": lengths, "rows": self.rows(),
+                 "messages": self.messages, "already": self.already, "not_recorded": self.not_recorded,
+                 "ended": sorted(self.ended), "cursors": cursors}
+        save_state(self.state_path, state, self.fsync)
+        self._saved = state
+
+    def _io_failed(self, e: OSError) -> None:
+        """A write failed: lack of space pauses the recording; anything else ends the service."""
+        if e.errno not in NO_SPACE:
+            raise e
+        self._pause(e)
+
+    def _pause(self, e: OSError) -> None:
+        saved = self._saved
+        # What was handled after the checkpoint is cut back with it: not recorded.
+        self.not_recorded += max(0, self.messages - (int(saved["messages"]) if saved else 0))
+        if self.writer is not None:
+            self._files_before += self.writer.stats.files
+            self._bytes_before += self.writer.stats.bytes_in
+        for closing in (self.writer, self.csv):
+            if closing is not None:
+                closing.discard()
+        self.writer = self.csv = None
+        if saved is not None:
+            self._restore(saved)
+            try:  # leave the capture and the CSVs consistent now: the run may end before space returns
+                roll_back(self.out_dir, (saved["file"], saved["bytes"]))
+                CsvOutputs(self.out_dir, mobile=self.mobile, append=True,
+                           lengths={k: int(v) for k, v in saved["csv"].items()}).discard()
+            except (OSError, ValueError):
+                pass  # done again, fully, when writing resumes
+        else:
+            self.messages, self._rows_before = 0, {}
+        now = time.monotonic()
+        if self.paused_since is None:
+            self.paused_since = now
+            self._pause_reason = e.strerror or str(e)
+            self.ctx.report(f"recorder: {self._pause_reason} in {self.out_dir}: recording paused, the run goes on; "
+                            f"looking for space every {SPACE_RETRY_S:g} s")
+        self._next_try = now + SPACE_RETRY_S
+        self.ctx.set_state("degraded", self._paused_message())
+
+    def _paused_message(self) -> str:
+        since = time.strftime("%H:%M:%S", time.localtime(time.time() - (time.monotonic() - (self.paused_since or 0))))
+        return (f"{self._pause_reason} in {self.out_dir}: not recording since {since}; "
+                f"{self.not_recorded} messages not recorded; looking for space every {SPACE_RETRY_S:g} s")
+
+    def _space_returned(self) -> bool:
+        try:
+            return shutil.disk_usage(self.out_dir).free >= 2 * self.chunk_size + (64 << 10)
+        except OSError:
+            return True  # cannot tell: trying costs little
+
+    def _retry(self) -> None:
+        now = time.monotonic()
+        if now < self._next_try:
+            return
+        self._next_try = now + SPACE_RETRY_S
+        if not self._space_returned():
+            return
+        try:
+            self._start(resume=True, restart=False)  # as a restarted recorder: a new file after the checkpoint
+        except OSError as e:
+            if e.errno not in NO_SPACE:
+                raise
+            self._pause(e)
+            return
+        assert self.paused_since is not None
+        paused = now - self.paused_since
+        self.paused_s += paused
+        self.paused_since = None
+        self.ctx.report(f"recorder: space again in {self.out_dir}: recording resumed in {self.writer.path.name} "
+                        f"after {paused:.0f} s; {self.not_recorded} messages not recorded")
+        self.ctx.set_state("running")
+
+    @property
+    def paused(self) -> bool:
+        return self.writer is None
+
+    @property
+    def files(self) -> int:
+        """Capture files this process opened."""
+        return self._files_before + (self.writer.stats.files if self.writer is not None else 0)
+
+    @property
+    def bytes_in(self) -> int:
+        return self._bytes_before + (self.writer.stats.bytes_in if self.writer is not None else 0)
+
+    # --- messages ---
 
     def _new_key(self, topic: str, msg: Any) -> _Key:
         rel = topic[len(self.prefix):] if topic.startswith(self.prefix) else topic
@@ -134,6 +377,7 @@ class Recorder:
         if "recorder" not in graph.consumers(self.ctx.site, stream, self.mode):
             stream = None
         k = _Key(topic, rel, kind, bus_channel(topic, kind), stream)
+        k.seq, k.stamp = self._cursors.pop(topic, (-1, NEVER))
         self._keys[topic] = k
         return k
 
@@ -150,7 +394,6 @@ class Recorder:
         if now < self._last_log:
             now = self._last_log
         self._last_log = now
-        write = self.writer.write
         keys = self._keys
         ctx = self.ctx
         data_seen = False
@@ -170,7 +413,7 @@ class Recorder:
                     msg, err = None, str(e)
             if k is None:
                 k = self._new_key(topic, msg)
-            stamp = 0
+            stamp, seq, kind = 0, -1, None
             if msg is not None:
                 if not isinstance(msg, dict):
                     err = f"message is a {type(msg).__name__}, not a map"
@@ -179,18 +422,38 @@ class Recorder:
                     if type(stamp) is not int or type(seq) is not int or type(kind) is not str:
                         err = "message lacks the envelope (kind, seq, stamp_ns)"
                         stamp = stamp if type(stamp) is int else 0
-            write(topic, payload, now, stamp if stamp > 0 else 0, k.spec)
-            self.messages += 1
+            if err is None and seq <= k.seq and stamp <= k.stamp:
+                # In the capture already: re-delivered from a publisher's cache after a restart.
+                self.already += 1
+                if kind == "end":
+                    self._ended(k, msg)
+            elif self.writer is None:  # paused: no space
+                self.not_recorded += 1
+                if kind == "end" and err is None:
+                    self._ended(k, msg)
+            else:
+                counted = False
+                try:
+                    self.writer.write(topic, payload, now, stamp if stamp > 0 else 0, k.spec)
+                    self.messages += 1
+                    counted = True
+                    if err is None:
+                        k.seq = seq
+                        if stamp > k.stamp:
+                            k.stamp = stamp
+                        try:
+                            self._use(k, kind, msg, now)
+                        except (KeyError, TypeError, ValueError, AttributeError) as e:
+                            self._bad(k, f"{kind} message unusable ({type(e).__name__}: {e})")
+                except OSError as e:
+                    self._io_failed(e)  # cuts back to the checkpoint what `messages` counted since
+                    self.not_recorded += not counted
             if err is not None:
                 self._bad(k, err)
                 continue
             if kind not in CONTROL_KINDS:
                 data_seen = True
-            try:
-                self._use(k, kind, msg, now)
-            except (KeyError, TypeError, ValueError, AttributeError) as e:
-                self._bad(k, f"{kind} message unusable ({type(e).__name__}: {e})")
-            if k.stream is not None:
+            if k.stream is not None:  # recorded or not: the run must never wait on the recorder
                 ctx.consumed(k.stream, seq)
                 self._unflushed_acks += 1
         if self._unflushed_acks >= ACK_EARLY:
@@ -200,15 +463,22 @@ class Recorder:
             ctx.flush_acks()
         if data_seen:
             self.last_data = time.monotonic()
-        if self.messages % COUNTER_EVERY < len(batch):
+        if (self.messages + self.already + self.not_recorded) % COUNTER_EVERY < len(batch):
             self.update_counters()
         self.tick()
+
+    def _ended(self, k: _Key, msg: dict[str, Any]) -> None:
+        src = str(msg.get("source") or k.rel.rsplit("/", 1)[-1])
+        self.ended.add(src)
+        if self.producers and self.producers <= self.ended and self.all_ended_at is None:
+            self.all_ended_at = time.monotonic()
 
     def _use(self, k: _Key, kind: str, msg: dict[str, Any], now: int) -> None:
         if kind == "scan":
             if self.mirror is not None:
                 self.mirror.on_scan(msg, now)
         elif kind in ("tracks", "event", "detections"):
+            assert self.csv is not None
             self.csv.write(msg)
             if kind == "tracks" and self.mirror is not None:
                 self.mirror.on_tracks(msg, now)
@@ -216,23 +486,31 @@ class Recorder:
             if self.mirror is not None:
                 self.mirror.on_calibration(msg, now)
         elif kind == "end":
-            src = str(msg.get("source") or k.rel.rsplit("/", 1)[-1])
-            self.ended.add(src)
-            if self.producers and self.producers <= self.ended and self.all_ended_at is None:
-                self.all_ended_at = time.monotonic()
+            self._ended(k, msg)
 
     def tick(self) -> None:
-        if self.writer.tick():
-            self.csv.flush()
+        if self.writer is None:
+            self._retry()
+            return
+        try:
+            if self.writer.tick():  # flushed: the capture is on disk up to here
+                self._save_checkpoint()
+        except OSError as e:
+            self._io_failed(e)
 
     def update_counters(self) -> None:
-        st = self.writer.stats
+        rows = self.rows()
+        w = self.writer
         self.ctx.counters.update(
-            messages=self.messages, bad_messages=self.bad, bytes=st.bytes_in, files=st.files,
-            file=self.writer.path.name, channels=len(self._keys),
-            tracks_rows=self.csv.rows.get("tracks", 0), events_rows=self.csv.rows.get("event", 0),
-            detections_rows=self.csv.rows.get("detections", 0),
+            messages=self.messages, bad_messages=self.bad, bytes=self.bytes_in, files=self.files,
+            file=w.path.name if w else "", channels=len(self._keys),
+            tracks_rows=rows["tracks"], events_rows=rows["event"], detections_rows=rows["detections"],
         )
+        for name, n in (("already_recorded", self.already), ("not_recorded", self.not_recorded)):
+            if n:
+                self.ctx.counters[name] = n
+        if self.paused:
+            self.ctx.message = self._paused_message()
 
     def finished(self) -> bool:
         """A finite run is over: every producer ended and the bus is quiet (or the drain limit passed)."""
@@ -242,9 +520,38 @@ class Recorder:
         return t - self.last_data >= DRAIN_QUIET_S or t - self.all_ended_at >= DRAIN_MAX_S
 
     def close(self) -> None:
+        """Close the capture and the CSVs, and leave a checkpoint that says so. Paused, the capture
+        and the CSVs already stand at the last checkpoint."""
+        if self.writer is not None and self.csv is not None:
+            try:
+                lengths = self.csv.lengths()
+                self.writer.close()
+                self.csv.close()
+            except OSError as e:
+                self._io_failed(e)
+            else:
+                name = self.writer.path.name
+                state = dict(self._saved or {}, file=name, bytes=(self.out_dir / name).stat().st_size, csv=lengths,
+                             messages=self.messages, already=self.already, not_recorded=self.not_recorded,
+                             rows=self.rows(), ended=sorted(self.ended), closed=True)
+                try:
+                    save_state(self.state_path, state, self.fsync)
+                except OSError:
+                    pass  # the previous checkpoint stands; only a resume would read it
+        if self.paused_since is not None:
+            self.paused_s += time.monotonic() - self.paused_since
         self.update_counters()
-        self.writer.close()
-        self.csv.close()
+
+    def summary(self) -> str:
+        rows = self.rows()
+        line = (f"recorder: {self.messages} messages ({self.bad} bad) in {self.files} file(s) in {self.out_dir}; "
+                f"rows: tracks {rows['tracks']}, events {rows['event']}, detections {rows['detections']}")
+        if self.already:
+            line += f"; {self.already} re-delivered messages were recorded already"
+        if self.not_recorded:
+            line += (f"; {self.not_recorded} messages not recorded ({self._pause_reason or 'no space'}, "
+                     f"paused {self.paused_s:.0f} s)")
+        return line
 
 
 async def main(ctx: ServiceContext) -> int:
@@ -255,6 +562,8 @@ async def main(ctx: ServiceContext) -> int:
         raise UserError(f"cannot write to {out_dir}: {e.strerror or e}") from None
     sub = ctx.bus.subscribe(ctx.keys.everything)
     ctx.announce()
+    if rec.paused:
+        ctx.set_state("degraded", rec._paused_message())
 
     async def read() -> None:
         async for batch in sub.batches():
@@ -284,19 +593,18 @@ async def main(ctx: ServiceContext) -> int:
         if failed is None:
             rest = sub.drain_nowait()
             if rest:
-                rec.handle(rest)
+                try:
+                    rec.handle(rest)
+                except OSError as e:
+                    failed = e
         ctx.flush_acks()
         try:
             rec.close()
         except OSError as e:
             failed = failed or e
-    if isinstance(failed, OSError):  # e.g. the disk is full: nothing more can be kept; the run ends
+    if isinstance(failed, OSError):  # e.g. a disk gone read-only: nothing more can be kept; the run ends
         raise UserError(f"cannot write to {out_dir}: {failed.strerror or failed}") from None
     if failed is not None:
         raise failed
-    ctx.report(
-        f"recorder: {rec.messages} messages ({rec.bad} bad) in {rec.writer.stats.files} file(s) in {out_dir}; "
-        f"rows: tracks {rec.csv.rows.get('tracks', 0)}, events {rec.csv.rows.get('event', 0)}, "
-        f"detections {rec.csv.rows.get('detections', 0)}"
-    )
+    ctx.report(rec.summary())
     return 0
