@@ -28,8 +28,8 @@ from peopleflow.config import load_site
 from peopleflow.io.capture import iter_raw
 from peopleflow.io.csv_outputs import TABLES
 
-SECONDS = 50.0
-KILL_AT_S = (15.0, 30.0)  # data time (s since the first scan) of each SIGKILL
+SECONDS = 35.0
+KILL_AT_S = (10.0, 20.0)  # data time (s since the first scan) of each SIGKILL
 FLUSH_S = 1.0  # [recorder] flush_s (the default)
 
 
