@@ -125,3 +125,17 @@ def memory_site(name: str | None = None, sensors: int = 1) -> Site:
 
 def python(*args: str, env: dict[str, str]) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, *args], env=env, stdin=subprocess.DEVNULL)
+
+
+def simulated_hall(folder: Path, seconds: float, prefix: str = "t", extra: str = "") -> Path:
+    """`peopleflow simulate hall` (poses included) under a site name of its own, so its bus
+    keys never mix with another run's; `extra` is appended to the site file."""
+    import re
+
+    r = subprocess.run([PEOPLEFLOW, "simulate", "hall", "--duration", str(seconds), "--include-poses",
+                        "--out", str(folder)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    site = folder / "site.toml"
+    site.write_text(re.sub(r'(?m)^name = "hall"$', f'name = "{unique_site_name(prefix)}"', site.read_text(), count=1)
+                    + extra)
+    return site

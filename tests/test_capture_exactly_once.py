@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import re
 import signal
 import subprocess
 import time
@@ -21,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from busutil import PEOPLEFLOW, free_port, isolated_env, unique_site_name
+from busutil import PEOPLEFLOW, free_port, isolated_env, simulated_hall
 from peopleflow import messages
 from peopleflow.bus import Bus
 from peopleflow.config import load_site
@@ -34,13 +33,7 @@ FLUSH_S = 1.0  # [recorder] flush_s (the default)
 
 
 def simulate(folder: Path, seconds: float) -> Path:
-    r = subprocess.run([PEOPLEFLOW, "simulate", "hall", "--duration", str(seconds), "--include-poses",
-                        "--out", str(folder)], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
-    site = folder / "site.toml"
-    # a site name of its own: keys of other runs on this host never mix with this one's
-    site.write_text(re.sub(r'(?m)^name = "hall"$', f'name = "{unique_site_name("once")}"', site.read_text(), count=1))
-    return site
+    return simulated_hall(folder, seconds, "once")
 
 
 def log_lines(site_path: Path) -> dict[str, int]:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from busutil import PEOPLEFLOW, free_port, isolated_env, unique_site_name
+from busutil import PEOPLEFLOW, free_port, isolated_env, simulated_hall
 from peopleflow import messages
 from peopleflow.bus import Bus
 from peopleflow.config import load_site
@@ -105,13 +105,7 @@ def test_a_full_disk_pauses_the_recorder_and_it_resumes_when_space_returns(tmp_p
     disk = tmp_path / "small"
     small_disk(disk)
     try:
-        r = subprocess.run([PEOPLEFLOW, "simulate", "hall", "--duration", str(SECONDS), "--include-poses",
-                            "--out", str(tmp_path / "sim")], capture_output=True, text=True, timeout=120)
-        assert r.returncode == 0, r.stderr
-        site_path = tmp_path / "sim" / "site.toml"
-        site_path.write_text(re.sub(r'(?m)^name = "hall"$', f'name = "{unique_site_name("full")}"',
-                                    site_path.read_text(), count=1)
-                             + "\n[recorder]\nchunk_mb = 0.25\n")
+        site_path = simulated_hall(tmp_path / "sim", SECONDS, "full", extra="\n[recorder]\nchunk_mb = 0.25\n")
         site = load_site(site_path)
         out = disk / "out"
         endpoint = f"tcp/127.0.0.1:{free_port()}"
