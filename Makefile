@@ -22,13 +22,15 @@ $(STAMP): pyproject.toml
 demo: install
 	$(VENV)/bin/peopleflow demo
 
+# Two workers: the real-time suites (live runs) go one after another on one of them, see
+# tests/conftest.py. Plain `pytest` still runs everything in one process.
 test: install
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python -m pytest -q -n 2 --dist loadgroup
 
 # Skips the slow suites (they run in CI).
 test-fast: install
-	$(VENV)/bin/python -m pytest -q -m 'not slow'
+	$(VENV)/bin/python -m pytest -q -n 2 --dist loadgroup -m 'not slow'
 
 lint: install
 	$(VENV)/bin/ruff check .

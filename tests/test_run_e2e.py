@@ -92,6 +92,7 @@ def test_record_only_fast_replay(tmp_path):
     assert all(v == sorted(v) for v in got.values())
 
 
+@pytest.mark.realtime
 def test_a_crashed_service_is_restarted_and_sigterm_stops_cleanly(tmp_path):
     """Kill the tracking process by PID mid-run: the supervisor restarts it; SIGTERM then
     stops everything, the recorder last, leaving a complete, indexed capture."""

@@ -28,6 +28,7 @@ from . import graph, messages
 from .bus import ENV_ENDPOINT, Bus, endpoint_for
 from .config import Site, SiteError
 from .errors import EXIT_USER_ERROR
+from .signals import stop_signals
 
 ENV_SUPERVISOR = "PEOPLEFLOW_SUPERVISOR_PID"  # tells a service who started it (commands/service.py)
 
@@ -172,26 +173,22 @@ class Supervisor:
             t0_ns = min(firsts) if firsts else None
         start_at = time.time() + 3.0  # time for every process to come up before the first scan is due
 
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(NotImplementedError, RuntimeError):
-                loop.add_signal_handler(sig, self.stop_requested.set)
-
-        async with Bus(site, "supervisor", listen=True) as bus:
-            self.bus = bus
-            bus.announce()  # alive/supervisor: `peopleflow status` tells a run from no run
-            watch = bus.subscribe(bus.keys.status("*"))
-            events = bus.subscribe(bus.keys.events("*"))
-            watchers = [asyncio.ensure_future(self._watch(watch)), asyncio.ensure_future(self._watch(events))]
-            for spec in graph.services(site, o.graph):
-                child = Child(spec.name, self._argv(spec.name, t0_ns, start_at, offsets))
-                self.children[spec.name] = child
-                self._spawn(child)
-            rc = await self._supervise(finite)
-            await self._stop_all()
-            for w in watchers:
-                w.cancel()
-            self.bus = None
+        with stop_signals(self.stop_requested.set):
+            async with Bus(site, "supervisor", listen=True) as bus:
+                self.bus = bus
+                bus.announce()  # alive/supervisor: `peopleflow status` tells a run from no run
+                watch = bus.subscribe(bus.keys.status("*"))
+                events = bus.subscribe(bus.keys.events("*"))
+                watchers = [asyncio.ensure_future(self._watch(watch)), asyncio.ensure_future(self._watch(events))]
+                for spec in graph.services(site, o.graph):
+                    child = Child(spec.name, self._argv(spec.name, t0_ns, start_at, offsets))
+                    self.children[spec.name] = child
+                    self._spawn(child)
+                rc = await self._supervise(finite)
+                await self._stop_all()
+                for w in watchers:
+                    w.cancel()
+                self.bus = None
         shutil.rmtree(Path(tempfile.gettempdir()) / f"peopleflow-run-{os.getpid()}", ignore_errors=True)  # services' tracebacks
         return rc
 

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import signal
 import sys
 from pathlib import Path
 
 from ..fake_sensors.common import FAULTS, parse_fault
+from ..signals import stop_signals
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -78,9 +78,6 @@ async def _serve(args: argparse.Namespace, faults) -> int:
         return 2
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        with contextlib.suppress(NotImplementedError, RuntimeError):
-            loop.add_signal_handler(sig, stop.set)
     where = f"tcp://{args.host}:{server.port}"
     if args.pty and args.sensor == "hokuyo":
         where += f" and serial://{server.open_pty()}"
@@ -95,7 +92,8 @@ async def _serve(args: argparse.Namespace, faults) -> int:
         loop.add_signal_handler(signal.SIGUSR1, signalled)
     tasks = [asyncio.ensure_future(server.run_faults(faults))] if faults else []
     try:
-        await stop.wait()
+        with stop_signals(stop.set):
+            await stop.wait()
     finally:
         for t in tasks:
             t.cancel()

@@ -47,7 +47,12 @@ def main(args: argparse.Namespace) -> int:
                      on_event=console)
     t0 = time.time()
     rc = asyncio.run(sup.run())
-    ended = "outputs in" if rc == 0 else f"ended with errors (exit {rc}); what was kept is in"
+    if rc == 0:
+        ended = "outputs in"
+    elif rc == 130:  # a live run's normal end: SIGTERM or Ctrl-C
+        ended = "stopped (exit 130); outputs in"
+    else:
+        ended = f"ended with errors (exit {rc}); what was kept is in"
     print(f"peopleflow run: {site.name}: {time.time() - t0:.1f} s, {ended} {args.out}", file=sys.stderr)
     for line in sup.summary():
         print(line, file=sys.stderr)

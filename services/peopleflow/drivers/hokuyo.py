@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from .. import clock
 from . import hokuyo_scip as scip
 from .common import Client, DeviceScan
 from .transport import Transport, TransportError
@@ -114,7 +115,7 @@ class HokuyoClient(Client):
         angle_min = p.angle(req.start + (c - 1) / 2.0)
         angle_inc = p.angle(c) - p.angle(0)
         prefix = req.prefix
-        host_mono_ns = time.monotonic_ns()
+        host_mono_ns = clock.monotonic_ns()
         while True:
             for lines in self._framer.blocks():
                 self._scan_block(lines, prefix, req, angle_min, angle_inc, host_mono_ns)

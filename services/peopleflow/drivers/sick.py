@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import time
 
+from .. import clock
 from . import sick_cola as cola
 from .common import Client, DeviceScan
 from .transport import Transport, TransportError
@@ -99,7 +100,7 @@ class SickClient(Client):
         await self._send(t, method, name, args)
         want = REPLY[method]
         deadline = time.monotonic() + self.options.command_timeout_s
-        host_mono_ns = time.monotonic_ns()
+        host_mono_ns = clock.monotonic_ns()
         while True:
             # Frames already buffered first: a reply and scans can share one chunk.
             for payload in self._framer.frames():
@@ -160,7 +161,7 @@ class SickClient(Client):
         self._stream_start = time.monotonic()
         self._on_event("streaming", t.name)
 
-        host_mono_ns = time.monotonic_ns()
+        host_mono_ns = clock.monotonic_ns()
         while True:
             for payload in self._framer.frames():
                 r = self._handle(payload, host_mono_ns)

@@ -3,7 +3,7 @@
 Both give the same small interface: `await read()` returns the next chunk of bytes
 with the host time it arrived (b"" at end of stream), `await write(data)`, `close()`.
 The receive time is taken as soon as the bytes are handed over, because it feeds
-the clock estimator; it is the monotonic clock (time.monotonic_ns), which no step of
+the clock estimator; it is the monotonic clock (clock.monotonic_ns: time.monotonic_ns outside soaks), which no step of
 the wall clock moves (the driver service maps it onto the wall clock).
 """
 
@@ -12,8 +12,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import threading
-import time
 from pathlib import Path
+
+from .. import clock
 
 
 class TransportError(ConnectionError):
@@ -58,7 +59,7 @@ class TcpTransport(Transport):
             data = await self._reader.read(65536)
         except OSError as e:
             raise TransportError(f"{self.name}: {e}") from None
-        return data, time.monotonic_ns()
+        return data, clock.monotonic_ns()
 
     async def write(self, data: bytes) -> None:
         try:
@@ -107,7 +108,7 @@ class SerialTransport(Transport):
                 self._put(e)
                 return
             if data:
-                self._put((data, time.monotonic_ns()))
+                self._put((data, clock.monotonic_ns()))
 
     def _put(self, item) -> None:
         with contextlib.suppress(RuntimeError):  # loop closed

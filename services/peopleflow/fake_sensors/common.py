@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import clock
+
 FAULTS = ("disconnect", "garbage", "stall", "checksum", "truncate", "powercycle", "kill")
 
 
@@ -95,8 +97,13 @@ class DeviceClock:
         return self.at(time.monotonic())
 
     def at(self, mono: float) -> int:
-        """The counter at monotonic time `mono` (a scan's scheduled time, not when the loop got to it)."""
-        return int(self.start + max(0.0, mono - self.origin) * self.rate * self.tps) % self.modulus
+        """The counter at monotonic time `mono` (a scan's scheduled time, not when the loop got to it).
+
+        It counts data time (clock.py): in a soak the counter runs as much faster as the host's
+        data clock does, so the drift and the wrap-arounds of days pass in minutes.
+        """
+        elapsed = clock.data_monotonic(mono) - clock.data_monotonic(self.origin)
+        return int(self.start + max(0.0, elapsed) * self.rate * self.tps) % self.modulus
 
 
 @dataclass

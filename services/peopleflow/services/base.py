@@ -9,10 +9,8 @@ status message every second and a last one on the way out.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import gc
 import os
-import signal
 import sys
 import time
 from collections.abc import Awaitable, Callable
@@ -24,6 +22,7 @@ from .. import graph, messages
 from ..bus import Bus, Publisher, Subscription
 from ..config import Site
 from ..errors import UserError
+from ..signals import stop_signals
 
 STATUS_PERIOD_S = 1.0
 ACK_PERIOD_S = 0.02  # well inside the window: 512 messages are >= 0.34 s even at 1,500 frames/s
@@ -219,7 +218,6 @@ ServiceMain = Callable[[ServiceContext], Awaitable[int | None]]
 
 
 async def _serve(site: Site, name: str, main: ServiceMain, options: ServiceOptions) -> int:
-    loop = asyncio.get_running_loop()
     async with Bus(site, name) as bus:
         ctx = ServiceContext(site, name, bus, options)
         task = asyncio.current_task()
@@ -231,10 +229,6 @@ async def _serve(site: Site, name: str, main: ServiceMain, options: ServiceOptio
             ctx.stopping.set()
             ctx.acks_changed.set()  # a producer waiting on its flow window stops waiting
 
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(NotImplementedError, RuntimeError):
-                loop.add_signal_handler(sig, on_signal)
-
         async def heartbeat() -> None:
             while True:
                 await asyncio.sleep(STATUS_PERIOD_S)
@@ -242,26 +236,27 @@ async def _serve(site: Site, name: str, main: ServiceMain, options: ServiceOptio
 
         hb = asyncio.create_task(heartbeat())
         rc = 1
-        try:
-            rc = int(await main(ctx) or 0)
-            if rc == 0:
-                ctx.set_state("done")
-            else:
-                ctx.set_state("error", ctx.message or f"exit status {rc}")
-        except asyncio.CancelledError:
-            ctx.set_state("stopped")
-            rc = 0
-        except UserError as e:
-            ctx.set_state("error", str(e))  # the supervisor's reason: the user's one line
-            raise
-        except Exception as e:
-            ctx.set_state("error", f"{type(e).__name__}: {e}")
-            raise
-        finally:
-            hb.cancel()
-            for t in ctx._flow_tasks:
-                t.cancel()
-            ctx.flush_acks()
+        with stop_signals(on_signal, ignore_after=True):
+            try:
+                rc = int(await main(ctx) or 0)
+                if rc == 0:
+                    ctx.set_state("done")
+                else:
+                    ctx.set_state("error", ctx.message or f"exit status {rc}")
+            except asyncio.CancelledError:
+                ctx.set_state("stopped")
+                rc = 0
+            except UserError as e:
+                ctx.set_state("error", str(e))  # the supervisor's reason: the user's one line
+                raise
+            except Exception as e:
+                ctx.set_state("error", f"{type(e).__name__}: {e}")
+                raise
+            finally:
+                hb.cancel()
+                for t in ctx._flow_tasks:
+                    t.cancel()
+                ctx.flush_acks()
         return rc
 
 

@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from .. import graph, messages
+from .. import clock, graph, messages
 from ..algorithms.clock_sync import ClockSync, Unwrapper
 from ..config import Sensor
 from ..drivers.common import Client, DeviceScan, DriverOptions
@@ -52,7 +52,7 @@ CATCH_UP = 500e-6
 
 def wall_minus_mono() -> int:
     """The host's wall clock minus its monotonic clock, now (ns)."""
-    return time.time_ns() - time.monotonic_ns()
+    return clock.time_ns() - clock.monotonic_ns()
 
 
 class Stamper:
@@ -68,7 +68,10 @@ class Stamper:
 
     def __init__(self, wall_minus_mono: Callable[[], int] = wall_minus_mono,
                  report: Callable[[str], None] | None = None) -> None:
-        self.sync = ClockSync()
+        # In a soak (clock.py) data time runs SCALE times faster but the network's jitter does
+        # not: the fit's window and buckets, which are about how many scans it sees, and the
+        # unwrapper's tolerance, which is about jitter, scale with it (1 on a real site).
+        self.sync = ClockSync(window_s=120.0 * clock.SCALE, bucket_s=0.5 * clock.SCALE, min_span_s=10.0 * clock.SCALE)
         self.unwrapper: Unwrapper | None = None
         self.epochs = 0  # of the device clock
         self.wall_steps = 0  # of the host's wall clock
@@ -87,7 +90,7 @@ class Stamper:
         host_mono = s.host_mono_ns
         anchor = self._anchor(host_mono)
         if self.unwrapper is None or self.unwrapper.modulus != s.modulus_ns:
-            self.unwrapper = Unwrapper(s.modulus_ns)
+            self.unwrapper = Unwrapper(s.modulus_ns, tolerance_ns=int(250e6 * clock.SCALE))
         sync_dev, new_epoch = self.unwrapper.unwrap(s.sync_device_ns, host_mono)
         if new_epoch:
             # Device restarted (or first scan): its clock has a new offset.
