@@ -42,7 +42,8 @@ async def test_every_kind_is_recorded_on_its_channel_with_its_schema(tmp_path, m
     name = unique_site_name("rec")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     monkeypatch.setenv("PEOPLEFLOW_BUS", endpoint)
-    site_path = write_site(tmp_path, name, sensors=("sick", "hokuyo"))
+    # scans are mirrored only with a rate (default 0: `export --foxglove` derives them)
+    site_path = write_site(tmp_path, name, sensors=("sick", "hokuyo"), recorder="foxglove_scan_hz = 5")
     site = load_site(site_path)
     out = tmp_path / "out"
     async with Bus(site, "test", listen=True) as bus:
@@ -115,7 +116,8 @@ async def test_acks_cover_every_scan_and_a_sigterm_closes_the_rotated_capture(tm
     name = unique_site_name("ack")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     monkeypatch.setenv("PEOPLEFLOW_BUS", endpoint)
-    site_path = write_site(tmp_path, name, recorder="rotate_mb = 2.0\nchunk_mb = 0.25")
+    # with the 5 Hz scan mirror the capture is big enough for a few 2 MB files
+    site_path = write_site(tmp_path, name, recorder="rotate_mb = 2.0\nchunk_mb = 0.25\nfoxglove_scan_hz = 5")
     site = load_site(site_path)
     out = tmp_path / "out"
     n = 3000

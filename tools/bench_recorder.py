@@ -130,7 +130,7 @@ async def bench(args: argparse.Namespace) -> int:
         print(f"  throughput : {n / dt:,.0f} scans/s end to end (publish -> recorder ack), {dt:.2f} s")
         print(f"  recorder   : {cpu:.2f} CPU s = {cpu / n * 1e6:.1f} us/scan -> {n / cpu:,.0f} scans per CPU-second")
         print(f"  memory     : peak RSS {hwm / 1024:.0f} MiB; RSS mid-run {mid_rss / 1024:.0f} MiB, end {rss / 1024:.0f} MiB")
-        print(f"  capture    : {size / 1e6:.1f} MB ({size / n:.0f} B/scan incl. Foxglove mirror)")
+        print(f"  capture    : {size / 1e6:.1f} MB ({size / n:.0f} B/scan; a Foxglove scan mirror only with --recorder-toml 'foxglove_scan_hz = 5')")
         print(f"  exit       : {proc.returncode}; {err.strip().splitlines()[-1] if err.strip() else ''}")
         return 0 if proc.returncode == 0 else 1
 

@@ -131,8 +131,9 @@ class RecorderConfig:
     zstd_level: int | None = None  # None: 1 with --fast, 3 otherwise
     chunk_mb: float = 1.0
     fsync: bool = False
-    foxglove: bool = True  # write the Foxglove mirror channels
-    foxglove_scan_hz: float = 5.0  # Foxglove scan mirror rate per sensor; 0 mirrors every scan
+    foxglove: bool = True  # write the Foxglove mirror channels (transforms, people; scans as below)
+    foxglove_scan_hz: float = 0.0  # Foxglove scan mirror rate per sensor; 0: none (`export --foxglove` derives them)
+    compact: bool = False  # scans as delta-coded integer mm where lossless (io/scan_layout.py); breaks the float32 contract
 
 
 @dataclass(frozen=True)

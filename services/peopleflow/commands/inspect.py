@@ -39,8 +39,6 @@ import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from ..config import SENSOR_MODELS
 from ..io import rosbag
 from ..io.records import ReadStats, Scan
@@ -306,7 +304,7 @@ def _topic_wanted(topic: str, topics: list[str] | None) -> bool:
 
 def _is_scan_channel(ch) -> bool:
     return (ch.message_encoding == MESSAGE_ENCODING and ch.topic.endswith("/scan")
-            and ch.schema_name in ("scan", ""))
+            and ch.schema_name in ("scan", "scan_compact", ""))  # scan_compact: io/scan_layout.py
 
 
 class _ScanChannel:
@@ -314,8 +312,9 @@ class _ScanChannel:
 
     def __init__(self, log: str, topic: str) -> None:
         from .. import messages
+        from ..io.scan_layout import scan_ranges
 
-        self.decode, self.message_error = messages.decode, messages.MessageError
+        self.decode, self.message_error, self.scan_ranges = messages.decode, messages.MessageError, scan_ranges
         self.row = Row(log, topic, ReadStats())
         self.gate = ScanGate(f"{log}:{topic}", _report, self.row.stats)
         self.n = 0
@@ -330,7 +329,7 @@ class _ScanChannel:
                 raise ValueError("not a map")
             if msg.get("kind") != "scan":
                 raise ValueError(f"a {msg.get('kind')!r} message, not a scan")
-            ranges = np.frombuffer(msg["ranges"], dtype="<f4")
+            ranges = self.scan_ranges(msg)  # float32 ranges, or a compact record's, bit for bit
             scan = Scan(stamp_ns=int(msg["stamp_ns"]), angle_min=float(msg["angle_min"]),
                         angle_increment=float(msg["angle_increment"]), ranges=ranges,
                         range_max=float(msg.get("range_max", float("nan"))), line=self.n)

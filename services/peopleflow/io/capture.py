@@ -5,6 +5,11 @@
     for m in iter_raw("out/capture.mcap"):                     # RawMessage, payload bytes
         ...
 
+Readers hand out what crossed the bus: a scan (or detections message) the recorder
+stored compact (`[recorder] compact = true`: ranges as integer millimetres, delta
+coded, io/scan_layout.py) comes back as the float32 message it was made from, byte
+for byte, so old and compact captures read (and replay) alike.
+
 Reading is a tolerant stream read, record by record, in file order (which is
 log-time order for the recorder's files): a file cut short by a crash (no
 summary, a cut final chunk) yields every message up to the damage and reports
@@ -36,6 +41,7 @@ from mcap.records import Attachment, Channel, Header, Metadata, Schema
 
 from .. import messages
 from ..errors import UserError
+from . import scan_layout
 from .mcap_writer import BASE_NAME, MESSAGE_ENCODING, capture_set
 from .records import Odom, Scan
 
@@ -279,16 +285,26 @@ def iter_raw(
     stats: CaptureStats | None = None,
     report: Callable[[str], None] | None = _report,
     validate_crc: bool = False,
+    expand: bool = True,
 ) -> Iterator[RawMessage]:
-    """Every message of a file or capture folder, payload bytes as recorded."""
+    """Every message of a file or capture folder, payload bytes as they crossed the bus.
+
+    A message recorded compact (`[recorder] compact = true`, io/scan_layout.py) is
+    handed out as the payload it was made from, byte for byte; `expand=False` gives the
+    records as stored in the file."""
     stats = stats if stats is not None else CaptureStats()
     want = _topic_filter(topics)
+    compact = scan_layout.SCHEMA_KINDS
     for f in capture_files(path):
         rd = CaptureReader(f, validate_crc=validate_crc)
         stats.files += 1
         for m in rd:
             if want is None or want(m.channel.topic):
                 stats.messages += 1
+                if expand and m.channel.schema_name in compact:
+                    data = scan_layout.expand_payload(m.data)
+                    if data is not m.data:
+                        m = RawMessage(m.channel, m.log_time, m.publish_time, m.sequence, data)
                 yield m
         stats.corrupt_chunks += rd.corrupt_chunks
         if rd.truncated or rd.corrupt_chunks:
@@ -319,24 +335,30 @@ def read_capture(
 ) -> Iterator[tuple[str, dict[str, Any], int]]:
     """(topic, decoded message, log_time_ns) for every msgpack message of a file or capture folder.
 
-    Foxglove mirror channels (JSON) are left out. `kinds` keeps only those
-    message kinds; `check=True` validates each message against its schema. A
-    message that does not decode is counted in stats.bad and reported once per
-    topic, and reading goes on.
+    Foxglove mirror channels (JSON) are left out. A message recorded compact
+    comes back as the message it was made from (float32 `ranges` of a scan,
+    `free_ranges` of detections, bit for bit: io/scan_layout.py). `kinds` keeps only those message kinds; `check=True`
+    validates each message against its schema. A message that does not decode
+    is counted in stats.bad and reported once per topic, and reading goes on.
     """
     stats = stats if stats is not None else CaptureStats()
     want_kinds = set(kinds) if kinds is not None else None
     reported: set[str] = set()
-    for m in iter_raw(path, topics, stats, report):
+    kind_of, coded = scan_layout.SCHEMA_KINDS, scan_layout.CODED
+    for m in iter_raw(path, topics, stats, report, expand=False):
         ch = m.channel
         if ch.message_encoding != MESSAGE_ENCODING:
             continue
-        if want_kinds is not None and ch.schema_name and ch.schema_name not in want_kinds:
+        if want_kinds is not None and ch.schema_name and kind_of.get(ch.schema_name, ch.schema_name) not in want_kinds:
             continue  # cheap skip by channel schema, no decode
         try:
-            msg = messages.decode(m.data, check=check)
+            msg = messages.decode(m.data, check=False)
             if not isinstance(msg, dict):
                 raise messages.MessageError("not a map")
+            if msg.get("kind") in coded:
+                msg = scan_layout.expand_record(msg)
+            if check:
+                messages.validate(msg)
         except messages.MessageError as e:
             stats.bad += 1
             if ch.topic not in reported:
@@ -362,7 +384,8 @@ def read_sensor_scans(
     Scans come from the channel whose topic ends in `/<sensor_id>/scan` (the
     contract's capture.mcap rule), odometry from `/<sensor_id>/odom`, in
     recording order; `Scan.line` is the 1-based index of the message in that
-    sensor's scan channel (for reports).
+    sensor's scan channel (for reports). Compact scans come back bit for bit
+    as they were published (read_capture).
     """
     import numpy as np
 

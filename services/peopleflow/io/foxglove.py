@@ -1,12 +1,23 @@
-"""Foxglove mirror channels, so a capture opens in Foxglove as it is.
+"""Foxglove channels: transforms and people mirrored live, scans derived at export time.
 
 Beside the msgpack channels (the record of the bus), the recorder writes JSON
 channels with Foxglove's well-known schemas:
 
-    foxglove/scan/<sensor>   foxglove.LaserScan     frame_id = sensor id, ranges in metres
     foxglove/tf              foxglove.FrameTransform  site -> <sensor>, from the site file's poses
                                                     and from every calibration message
     foxglove/people          foxglove.SceneUpdate   a cylinder and an id label per track
+    foxglove/scan/<sensor>   foxglove.LaserScan     frame_id = sensor id, ranges in metres; only
+                                                    with `[recorder] foxglove_scan_hz` > 0
+
+and `peopleflow export CAPTURE --foxglove OUT.mcap` (`export_foxglove`) writes all
+three from any capture, old or compact, into a file of their own: every scan as a
+LaserScan, at the capture's log times. A recorded scan mirror was 8-11% of a capture
+of the simulated hall (zstd 1-3; 5 Hz of JSON per sensor, ~2,200 B a SICK scan after
+zstd) for data the capture already holds, so by default the recorder mirrors no scans
+(`foxglove_scan_hz = 0`; a rate, e.g. 5, mirrors at most that many per sensor and
+second, by message stamp). Transforms and people stay (2.4% of a default capture, 5%
+of a compact one: a scene of the hall's tracks is ~140 B after zstd), so a capture
+opened as it is still shows who was where (tools/bench_capture_size.py).
 
 (The topics never end in `/<sensor-id>/scan`: that suffix is the contract's
 scan channel.) The LaserScan pose is the identity because the scan sits in its
@@ -23,11 +34,8 @@ Cost: the ranges go through a lookup table of millimetre texts (one numpy
 gather of fixed-width entries padded with JSON whitespace: ~30 us a scan here,
 the same as orjson's numpy path, which needs no new dependency this way); the
 JSON is ~8.6 kB a scan and its zstd compression costs about twice that again,
-so one mirrored scan costs ~3x a recorded one. Scans are therefore mirrored at
-most `scan_hz` per sensor by message stamp (default 5 Hz, `[recorder]
-foxglove_scan_hz`, 0 = every scan): with 50 Hz scanners that is one scan in
-ten, and the mirror adds ~30% to the recorder's CPU instead of ~300%. Frames
-and people are mirrored in full (small).
+so one mirrored scan costs ~3x a recorded one in the recorder: another reason to
+leave it to the export.
 
 The JSON Schemas below are compact descriptions of the Foxglove message
 definitions, enough for Foxglove, which recognises the schema by name.
@@ -39,11 +47,16 @@ import json
 import math
 import time
 from collections.abc import Callable
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .mcap_writer import CaptureWriter, ChannelSpec
+from .mcap_writer import LIBRARY, CaptureWriter, ChannelSpec, McapFile
+from .scan_layout import scan_ranges
+
+if TYPE_CHECKING:
+    from .capture import CaptureStats
 
 ROOT_FRAME = "site"
 TOPIC_SCAN = "foxglove/scan/{sensor}"
@@ -248,10 +261,12 @@ class FoxgloveMirror:
     """
 
     def __init__(self, writer: CaptureWriter | None = None, poses: dict[str, tuple[float, float, float]] | None = None,
-                 scan_hz: float = 5.0, root_frame: str = ROOT_FRAME, clock: Callable[[], int] | None = None):
+                 scan_hz: float | None = None, root_frame: str = ROOT_FRAME, clock: Callable[[], int] | None = None):
         self.writer = writer
         self.root = root_frame
-        self.min_interval_ns = int(1e9 / scan_hz) if scan_hz and scan_hz > 0 else 0
+        # scan_hz: None mirrors every scan, 0 none, a rate at most that many per sensor and second
+        self.scans = scan_hz is None or scan_hz > 0
+        self.min_interval_ns = int(1e9 / scan_hz) if scan_hz is not None and scan_hz > 0 else 0
         self.poses: dict[str, tuple[float, float, float]] = dict(poses or {})
         self.offsets_ns: dict[str, int] = {}
         self._last_scan: dict[str, int] = {}
@@ -261,9 +276,9 @@ class FoxgloveMirror:
         self._last_log = 0
         self.counts = {"scans": 0, "skipped_scans": 0, "transforms": 0, "scenes": 0}
 
-    def attach(self, writer: CaptureWriter) -> None:
+    def attach(self, writer: CaptureWriter | McapSink, log_time_ns: int = 0) -> None:
         self.writer = writer
-        self.write_transforms(self._last_log)
+        self.write_transforms(log_time_ns or self._last_log)
 
     def on_new_file(self, writer: CaptureWriter) -> None:
         self.writer = writer
@@ -280,6 +295,8 @@ class FoxgloveMirror:
     def on_scan(self, msg: dict[str, Any], log_time_ns: int) -> bool:
         """Mirror one scan (subject to the rate limit); True if written."""
         self._last_log = log_time_ns
+        if not self.scans:
+            return False
         sensor = str(msg["sensor"])
         stamp = int(msg["stamp_ns"])
         if self.min_interval_ns:
@@ -292,7 +309,7 @@ class FoxgloveMirror:
         spec = self._scan_specs.get(sensor)
         if spec is None:
             spec = self._scan_specs[sensor] = _spec(TOPIC_SCAN.format(sensor=sensor), LASER_SCAN_SCHEMA)
-        ranges = np.frombuffer(msg["ranges"], dtype="<f4")
+        ranges = scan_ranges(msg)  # a bus scan, or a compact capture record
         data = laser_scan_json(sensor, stamp + self.offsets_ns.get(sensor, 0), float(msg["angle_min"]),
                                float(msg["angle_increment"]), ranges)
         assert self.writer is not None
@@ -313,3 +330,74 @@ class FoxgloveMirror:
         self.writer.write(TOPIC_PEOPLE, scene_update_json(msg.get("tracks") or [], int(msg["stamp_ns"]), self.root),
                           log_time_ns, int(msg["stamp_ns"]), self._people_spec)
         self.counts["scenes"] += 1
+
+
+# --- derived at export time: `peopleflow export CAPTURE --foxglove OUT.mcap` ---
+
+
+class McapSink:
+    """One MCAP file written through the FoxgloveMirror's `write` (channels declared on first use)."""
+
+    def __init__(self, path: Path, compression_level: int = 3, chunk_size: int = 1 << 20):
+        self.path = Path(path)
+        self.file = McapFile(self.path, chunk_size, compression_level, library=LIBRARY + "-export", threaded=True)
+        self._ids: dict[str, int] = {}
+        self._schema_ids: dict[str, int] = {}
+        self.messages = 0
+
+    def write(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int = 0,
+              spec: ChannelSpec | None = None) -> None:
+        cid = self._ids.get(topic)
+        if cid is None:
+            spec = spec or ChannelSpec(topic, "json")
+            sid = 0
+            if spec.schema_name:
+                sid = self._schema_ids.get(spec.schema_name, 0)
+                if not sid:
+                    sid = self._schema_ids[spec.schema_name] = self.file.add_schema(
+                        spec.schema_name, spec.schema_encoding, spec.schema_data)
+            cid = self._ids[topic] = self.file.add_channel(topic, spec.message_encoding, sid, dict(spec.metadata))
+        self.file.add_message(cid, log_time_ns, max(0, publish_time_ns), data)
+        self.messages += 1
+
+    def close(self) -> None:
+        self.file.close()
+
+    def discard(self) -> None:
+        """Give up the file (an export that failed leaves nothing half written)."""
+        self.file.discard()
+        self.path.unlink(missing_ok=True)
+
+
+def export_foxglove(capture: str | Path, out: str | Path, poses: dict[str, tuple[float, float, float]] | None = None,
+                    stats: CaptureStats | None = None, compression_level: int = 3) -> dict[str, int]:
+    """Write a Foxglove-ready MCAP from any capture (float32 or compact scans, with or
+    without mirror channels): every scan as foxglove.LaserScan, the transforms (the site
+    file's poses, then each calibration message) and the people of every tracks message,
+    at the log times of the capture. Returns the mirror's counts."""
+    from .capture import read_capture
+
+    mirror = FoxgloveMirror(None, poses, scan_hz=None)
+    sink = McapSink(Path(out), compression_level)
+    try:
+        for _topic, msg, log in read_capture(capture, kinds=("scan", "calibration", "tracks"), stats=stats):
+            if mirror.writer is None:
+                mirror.attach(sink, log)
+            kind = msg.get("kind")
+            try:
+                if kind == "scan":
+                    mirror.on_scan(msg, log)
+                elif kind == "tracks":
+                    mirror.on_tracks(msg, log)
+                elif kind == "calibration":
+                    mirror.on_calibration(msg, log)
+            except (KeyError, TypeError, ValueError, AttributeError):
+                if stats is not None:
+                    stats.bad += 1
+        if mirror.writer is None:
+            mirror.attach(sink, 1)
+    except BaseException:
+        sink.discard()
+        raise
+    sink.close()
+    return dict(mirror.counts)

@@ -44,6 +44,7 @@ memory at the compression ratio seen so far, so files come out at about
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import struct
@@ -710,6 +711,11 @@ class CaptureWriter:
         """Close the current file (summary, indexes) and continue in the next one."""
         assert self._file is not None
         self._file.close()
+        # its age for retention: the last write on the writer's clock (the file system's own
+        # mtime, except in a soak, where data time runs faster)
+        t = int(self._wall_clock() * 1e9)
+        with contextlib.suppress(OSError):
+            os.utime(self._file.path, ns=(t, t))
         self._open()
 
     # --- channels and messages ---

@@ -4,10 +4,17 @@ Subscribes to `pf/<site>/**` and, for every sample:
 
 - writes the payload bytes as received (never re-encoded) to the channel of its
   key in the rotating capture (io/mcap_writer.py; log time = receive time,
-  publish time = the message's stamp_ns),
+  publish time = the message's stamp_ns); with `[recorder] compact = true` a
+  scan (a detections message) is stored instead as its compact record
+  (io/scan_layout.py: `ranges` (`free_ranges`) as delta-coded integer
+  millimetres) when that gives the received payload back byte for byte, else as
+  received; those channels then have the schemas of schemas/capture-records/ and the
+  readers (io/capture.py) expand the records again,
 - writes tracks.csv / events.csv / detections.csv rows from tracks, event and
   detections messages (io/csv_outputs.py),
-- writes the Foxglove mirror channels (io/foxglove.py),
+- writes the Foxglove mirror channels (io/foxglove.py): transforms and people;
+  scans only with `foxglove_scan_hz` > 0 (`peopleflow export --foxglove` derives
+  them from any capture instead),
 - acknowledges gated streams it consumes (`ctx.consumed`), so a --fast
   replay never outruns the capture.
 
@@ -28,7 +35,10 @@ earlier capture in the folder is moved aside into capture-earlier-<time>/,
 never deleted, and the CSVs start over). Site `[recorder]`: flush_s, rotate_mb,
 rotate_s, retention_files, retention_days, retention_gb (config.RecorderConfig), and the raw keys
 `zstd_level` (default 1 with --fast, 3 otherwise), `chunk_mb` (1),
-`foxglove` (true), `foxglove_scan_hz` (5; 0 = every scan), `fsync` (false).
+`foxglove` (true), `foxglove_scan_hz` (0 = no scan mirror; a rate per sensor),
+`compact` (false), `fsync` (false). A compact recorder's status counts
+`compact_scans` / `float32_scans` (kept as received: not whole millimetres) and
+`compact_detections` / `float32_detections`.
 
 Exactly once. With every flush (and at each new file) the recorder saves a
 checkpoint, `recorder-state.json` beside the capture: the capture file and its
@@ -71,11 +81,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .. import graph, messages
+from .. import clock, graph, messages
 from ..errors import UserError
 from ..io.csv_outputs import ROW_DECODERS, TABLES, CsvOutputs
 from ..io.foxglove import FoxgloveMirror
 from ..io.mcap_writer import CaptureWriter, ChannelSpec, bus_channel, roll_back
+from ..io.scan_layout import CODED, compact_channel, compact_payload
 from .base import ServiceContext
 
 DRAIN_QUIET_S = 0.2  # two of the reliable publishers' heartbeats (bus.HEARTBEAT_S): time to recover a lost last sample
@@ -110,6 +121,7 @@ class _Key:
     kind: str | None
     spec: ChannelSpec
     stream: str | None  # gated stream to acknowledge, if the recorder is one of its consumers
+    coded: bool = False  # a compact recorder stores this key's messages compact where lossless
     seq: int = -1  # cursor: seq of the last message recorded on this key ...
     stamp: int = NEVER  # ... and the latest stamp_ns recorded on it
     reported: bool = False
@@ -157,10 +169,13 @@ class Recorder:
         self._keys: dict[str, _Key] = {}
         self.mobile = site.reference.mobile
         self.fsync = cfg.fsync
+        self.compact = bool(cfg.compact)
+        # a compact recorder's messages of the coded kinds (this process): stored compact / as received
+        self.coded = {kind: [0, 0] for kind in CODED}
         self.mirror: FoxgloveMirror | None = None
         if cfg.foxglove:
             poses = {s.id: (s.pose.x, s.pose.y, s.pose.yaw) for s in site.sensors if s.pose is not None}
-            self.mirror = FoxgloveMirror(None, poses, scan_hz=cfg.foxglove_scan_hz)
+            self.mirror = FoxgloveMirror(None, poses, scan_hz=max(0.0, cfg.foxglove_scan_hz))
         attachments = []
         if site.path is not None and Path(site.path).is_file():
             attachments.append(("site.toml", "application/toml", Path(site.path).read_bytes()))
@@ -180,6 +195,7 @@ class Recorder:
             metadata={"site": site.name, "graph": self.mode, "fast": str(fast).lower()},
             attachments=attachments,
             on_new_file=self._on_new_file,
+            wall_clock=clock.wall,
         )
         self.state_path = out_dir / STATE_FILE
         saved = load_state(self.state_path) if resume else None
@@ -376,7 +392,8 @@ class Recorder:
         stream = graph.stream_of(rel)
         if "recorder" not in graph.consumers(self.ctx.site, stream, self.mode):
             stream = None
-        k = _Key(topic, rel, kind, bus_channel(topic, kind), stream)
+        spec = compact_channel(topic, kind) if self.compact and kind is not None else None
+        k = _Key(topic, rel, kind, spec or bus_channel(topic, kind), stream, coded=spec is not None)
         k.seq, k.stamp = self._cursors.pop(topic, (-1, NEVER))
         self._keys[topic] = k
         return k
@@ -390,7 +407,7 @@ class Recorder:
 
     def handle(self, batch: list[tuple[str, bytes]]) -> None:
         """Record one batch of (key, payload) samples."""
-        now = time.time_ns()
+        now = clock.time_ns()  # log time: data time, so a soak rotates and ages files in it
         if now < self._last_log:
             now = self._last_log
         self._last_log = now
@@ -433,8 +450,11 @@ class Recorder:
                     self._ended(k, msg)
             else:
                 counted = False
+                stored = payload
+                if k.coded and err is None and kind == k.kind:
+                    stored = self._compact(k.kind, payload, msg if typed is None else None)
                 try:
-                    self.writer.write(topic, payload, now, stamp if stamp > 0 else 0, k.spec)
+                    self.writer.write(topic, stored, now, stamp if stamp > 0 else 0, k.spec)
                     self.messages += 1
                     counted = True
                     if err is None:
@@ -466,6 +486,19 @@ class Recorder:
         if (self.messages + self.already + self.not_recorded) % COUNTER_EVERY < len(batch):
             self.update_counters()
         self.tick()
+
+    def _compact(self, kind: str, payload: bytes, msg: dict[str, Any] | None) -> bytes:
+        """What a compact recorder stores of a message of a coded kind: its compact record
+        when that gives `payload` back byte for byte, else `payload` (msg: the payload
+        decoded whole, None when only typed fields were decoded)."""
+        if msg is None:
+            try:
+                msg = messages.decode(payload, check=False)
+            except messages.MessageError:
+                msg = None
+        rec = compact_payload(payload, msg) if isinstance(msg, dict) else None
+        self.coded[kind][rec is None] += 1
+        return payload if rec is None else rec
 
     def _ended(self, k: _Key, msg: dict[str, Any]) -> None:
         src = str(msg.get("source") or k.rel.rsplit("/", 1)[-1])
@@ -509,6 +542,9 @@ class Recorder:
         for name, n in (("already_recorded", self.already), ("not_recorded", self.not_recorded)):
             if n:
                 self.ctx.counters[name] = n
+        if self.compact:
+            (cs, fs), (cd, fd) = self.coded["scan"], self.coded["detections"]
+            self.ctx.counters.update(compact_scans=cs, float32_scans=fs, compact_detections=cd, float32_detections=fd)
         if self.paused:
             self.ctx.message = self._paused_message()
 
@@ -546,6 +582,10 @@ class Recorder:
         rows = self.rows()
         line = (f"recorder: {self.messages} messages ({self.bad} bad) in {self.files} file(s) in {self.out_dir}; "
                 f"rows: tracks {rows['tracks']}, events {rows['event']}, detections {rows['detections']}")
+        if self.compact:
+            (cs, fs), (cd, fd) = self.coded["scan"], self.coded["detections"]
+            line += (f"; compact: {cs} scans ({fs} kept as float32: not whole mm), "
+                     f"{cd} detections ({fd} kept as received)")
         if self.already:
             line += f"; {self.already} re-delivered messages were recorded already"
         if self.not_recorded:
