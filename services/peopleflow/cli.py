@@ -20,11 +20,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "service": ("service", "run one service of the graph (a driver or replayer, time-sync, fusion, ...)"),
     "inspect": ("inspect", "time span, scan count, mean interval, beams and bad lines of each log"),
     "recover": ("recover", "turn a truncated MCAP capture into a valid indexed one"),
-    "export": ("export", "write tracks.csv, events.csv, detections.csv from an MCAP capture"),
+    "export": ("export", "write tracks.csv, events.csv, detections.csv, or a Foxglove file, from an MCAP capture"),
     "events": ("events", "print a site's events live as they happen"),
     "status": ("status", "state, rates, lag, restarts and losses of a running site's services, live from its bus"),
     "eval": ("evaluate", "score tracks against ground truth (CLEAR-MOT, detection AP, event F1)"),
     "fake-sensor": ("fake_sensor", "serve a fake SICK or Hokuyo sensor on TCP, with fault injection"),
+    "detector": ("detector", "train and evaluate the boosted leg detector's model on labelled scans"),
 }
 # One rule for every command, said in each one's --help.
 PATHS_HELP = ("Paths on the command line are relative to the current folder; paths inside a site file "

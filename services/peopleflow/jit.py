@@ -70,11 +70,12 @@ def configure_cache() -> str:
 def warm_up() -> None:
     """Load (or, the first time on a machine, compile) every kernel a live frame calls."""
     configure_cache()
-    from .algorithms import fusion, people, tracker
+    from .algorithms import fusion, leg_features, people, tracker
 
     tracker.warm_up()
     fusion.warm_up()
     people.warm_up()
+    leg_features.warm_up()  # the boosted detector's
 
 
 def _writable(folder: Path) -> bool:

@@ -4,14 +4,16 @@ A detector turns one scan into the points that may belong to people, in the sens
 frame, with a score per point (per segment for segment-based detectors: every point of
 a segment carries its segment's score). Several detectors implement `Detector`; the
 site file picks one per sensor (`detector = "background" | "segments"`; default:
-background for a fixed sensor, segments for a mobile one). A boosted segment classifier
-(roadmap) is one more class with the same `detect`.
+background for a fixed sensor, segments for a mobile one). `boosted` classifies the
+segments with AdaBoosted stumps over the features of Arras et al. 2007 (leg_features.py,
+boosted.py; the model is trained by `peopleflow detector train`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -186,9 +188,116 @@ class SegmentDetector:
         )
 
 
+@dataclass(frozen=True)
+class BoostedParams:
+    threshold: float = 0.5  # a segment whose leg probability is at least this is a leg
+    # mean_speed needs the time between scans: detect(..., stamp_ns=...) gives it; without
+    # stamps, period_s > 0 is taken as the time from the scan before (0: speed unknown, 0)
+    period_s: float = 0.0
+    max_gap_s: float = 0.5  # a scan before older than this says nothing about speed
+
+
+def default_model_path() -> Path:
+    """The leg model shipped with peopleflow (peopleflow/models/legs.json)."""
+    from importlib.resources import files
+
+    return Path(str(files("peopleflow") / "models" / "legs.json"))
+
+
+class BoostedDetector:
+    """Legs from jump-distance segments classified by boosted stumps (Arras et al. 2007).
+
+    Every segment of the scan (leg_features.py: 18 cm jumps, segments of 2 or more points)
+    gets its leg probability from the model (boosted.py); the segments scoring at least
+    `threshold` are legs: their points carry that probability, and their centroids are
+    the legs. The segmentation and the features are the model's (its jump_m and feature
+    names), so a model is always fed what it was trained on.
+
+    `model`: a BoostedLegClassifier, a model file's path, a model dict, or None for the
+    model shipped with peopleflow (anything else, such as a background model the site's
+    calibration holds for this sensor, means nothing here and is ignored). ValueError
+    (one line naming the file) when a model file is missing or no model.
+    """
+
+    name = "boosted"
+
+    def __init__(self, model: Any | None = None, params: BoostedParams | None = None):
+        from . import leg_features as lf
+        from .boosted import BoostedLegClassifier
+
+        if isinstance(model, BoostedLegClassifier):
+            clf = model
+        elif isinstance(model, dict):
+            clf = BoostedLegClassifier.from_dict(model)
+        elif isinstance(model, (str, Path)):
+            clf = BoostedLegClassifier.load(model)
+        else:
+            clf = BoostedLegClassifier.load(default_model_path())
+        names = list(clf.feature_names or [])
+        unknown = [n for n in names if n not in lf.ALL_FEATURES]
+        if unknown or not names:
+            raise ValueError(f"leg model: unknown features {unknown or '(none named)'} "
+                             f"(this peopleflow computes {', '.join(lf.ALL_FEATURES)})")
+        self.model = clf
+        self.params = params or BoostedParams()
+        t = self.params.threshold
+        self._d_min = -np.inf if t <= 0.0 else np.inf if t >= 1.0 else float(np.log(t / (1.0 - t)))
+        self.ready = True
+        self._lf = lf
+        self._distance = lf.DISTANCE in names
+        every = lf.feature_names(self._distance)
+        cols = [every.index(n) for n in names]
+        self._cols = None if cols == list(range(len(every))) else np.array(cols, dtype=np.intp)
+        self._angles: np.ndarray | None = None
+        self._caller: Any = None
+        self._unit: tuple[np.ndarray, np.ndarray] | None = None
+        self._prev: np.ndarray | None = None
+        self._prev_ns: int | None = None
+        lf.warm_up()  # the compiled features load now, not during the first scan
+
+    def _unit_vectors(self, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """cos and sin of the beams (~25 us), kept while the angles stay: the caller's same
+        array with the same ends is taken as unchanged, any other array is compared whole."""
+        a = self._angles
+        if (a is None or len(a) != len(angles)
+                or not ((angles is self._caller and angles[0] == a[0] and angles[-1] == a[-1])
+                        or np.array_equal(a, angles))):
+            self._angles = np.array(angles, dtype=np.float64)
+            self._unit = self._lf.unit_vectors(self._angles)
+        self._caller = angles
+        return self._unit
+
+    def _dt(self, stamp_ns: int | None) -> float:
+        p = self.params
+        if self._prev is None:
+            return 0.0
+        if stamp_ns is not None and self._prev_ns is not None:
+            dt = (stamp_ns - self._prev_ns) * 1e-9
+            return dt if 0.0 < dt <= p.max_gap_s else 0.0
+        return p.period_s if p.period_s > 0.0 else 0.0
+
+    def detect(self, ranges: np.ndarray, angles: np.ndarray, stamp_ns: int | None = None) -> Detection:
+        r = np.asarray(ranges)
+        unit = self._unit_vectors(angles)
+        prev = self._prev if (self._prev is not None and len(self._prev) == len(r)) else None
+        dt = self._dt(stamp_ns) if prev is not None else 0.0
+        seg, X = self._lf.scan_features(r, angles, prev, dt, self.model.jump_m, self._distance, unit)
+        self._prev, self._prev_ns = np.array(r, dtype=np.float32), stamp_ns
+        if seg.count == 0:
+            return Detection.empty()
+        if self._cols is not None:
+            X = X[:, self._cols]
+        # probability >= threshold, as the decision (the probability is monotonic in it)
+        pts, beams, scores, ids, legs = self._lf.select_segments(seg, self.model.decision_function(X), self._d_min)
+        if len(legs) == 0:
+            return Detection.empty()
+        return Detection(pts, beams, scores, ids, legs)
+
+
 DETECTORS: dict[str, Callable[..., Detector]] = {
     "background": BackgroundDetector,
     "segments": SegmentDetector,
+    "boosted": BoostedDetector,
 }
 
 
@@ -196,7 +305,9 @@ def make_detector(kind: str, params: dict[str, Any] | None = None, model: Any | 
     """The detector a site file names for a sensor.
 
     `params` is the [fusion] table: its sub-tables [fusion.foreground] (ForegroundParams
-    and BackgroundParams) and [fusion.segments] (SegmentParams) tune the detectors.
+    and BackgroundParams), [fusion.segments] (SegmentParams) and [fusion.boosted]
+    (BoostedParams) tune the detectors. For "boosted", `model` is the leg model (a path,
+    a BoostedLegClassifier, or None for the shipped one; see BoostedDetector).
     """
     params = params or {}
     if kind == "background":
@@ -204,4 +315,7 @@ def make_detector(kind: str, params: dict[str, Any] | None = None, model: Any | 
         return BackgroundDetector(model, from_dict(fg.ForegroundParams, t), from_dict(BackgroundParams, t), range_max)
     if kind == "segments":
         return SegmentDetector(from_dict(sg.SegmentParams, params.get("segments", {})))
+    if kind == "boosted":
+        # `model`: a leg model's path (default: the shipped one), or a loaded one
+        return BoostedDetector(model, from_dict(BoostedParams, params.get("boosted", {})))
     raise ValueError(f"unknown detector {kind!r} (expected one of {', '.join(DETECTORS)})")
