@@ -48,7 +48,7 @@ SENSOR_MODELS: dict[str, SensorModel] = {
     "laserscan": SensorModel("laserscan", 0, 0.0, 0.0, 0.0, "m"),
 }
 
-DETECTORS = ("background", "segments")
+DETECTORS = ("background", "segments", "boosted")  # algorithms/detectors.py DETECTORS (not imported: numpy)
 FORMATS = ("carmen",)  # `format` of a file: source whose form cannot be told from its lines
 SOURCES = "file:PATH, rosbag:PATH, mcap:PATH, tcp://HOST:PORT, serial://DEVICE or sim"
 # Service names of the graph: a sensor id may not take one (each sensor's driver or replayer is a service named by its id).
@@ -83,6 +83,7 @@ class Sensor:
     protocol: str = "cola-a"
     detector: str = "background"
     fmt: str | None = None  # "carmen" to read a CARMEN log with file:
+    leg_model: Path | None = None  # detector = "boosted": its model file (None: the one shipped)
 
     @property
     def mobile(self) -> bool:
@@ -326,10 +327,9 @@ SENSOR = Table(
         "beams": int, "angle_min_deg": float, "angle_increment_deg": float, "range_max": float, "units": str,
         "topic": str, "odom_topic": str, "base_frame": str,  # rosbag
         "protocol": str,  # SICK
-        # A detector with keys of its own (interfaces.md section 5 plans `detector = "boosted"`
-        # with `model = "PATH"`, which `model` above already means otherwise) adds them here and
-        # _parse_sensor decides by `detector` which meaning a key has.
-        "detector": str,
+        # detector = "boosted" takes its model from `leg_model`, or from `model` when that
+        # names no sensor model (interfaces.md section 5: `model = "PATH"`; _parse_sensor)
+        "detector": str, "leg_model": str,
         "format": str,
         **SIM_SENSOR_KEYS,
     },
@@ -368,7 +368,8 @@ SCHEMA: dict[str, Table] = {
     "recorder": Table(classes=(RecorderConfig,)),
     # [fusion] is FusionParams; make_detector reads its sub-tables
     "fusion": Table({"foreground": Table(classes=(_A + "foreground:ForegroundParams", _A + "detectors:BackgroundParams")),
-                     "segments": Table(classes=(_A + "segments:SegmentParams",))},
+                     "segments": Table(classes=(_A + "segments:SegmentParams",)),
+                     "boosted": Table(classes=(_A + "detectors:BoostedParams",))},
                     (_A + "fusion:FusionParams",)),
     "clustering": Table(classes=(_A + "people:ClusterParams",)),
     "tracking": Table(classes=(_A + "tracker:TrackerParams",)),
@@ -542,14 +543,28 @@ def _parse_sensor(s: dict[str, Any], i: int, folder: Path, fail: Fail, check_fil
     if sid in RESERVED_NAMES:
         raise fail(f"{label} that id is the name of a service; choose another")
     model_name = s["model"]
-    if model_name not in SENSOR_MODELS:
-        raise fail(f"{label} unknown sensor model {model_name!r} ({_suggest(model_name, SENSOR_MODELS)})")
-    model = SENSOR_MODELS[model_name]
     source = s["source"]
     if not source:
         raise fail(f"{label} empty source (expected {SOURCES})")
-
     kind, path, host, port = _parse_source(source, sid, folder, fail)
+    leg_model = s.get("leg_model")
+    if s.get("detector") == "boosted" and model_name not in SENSOR_MODELS and leg_model is None:
+        # `model = "PATH"` (interfaces.md section 5): the leg model; a recording's scans say
+        # their own geometry, so the sensor model is the generic one
+        if kind not in ("rosbag", "mcap"):
+            raise fail(f"{label} model {model_name!r} is no sensor model; with detector = \"boosted\" give the "
+                       f"sensor model as model = \"...\" and the leg model as leg_model = \"{model_name}\"")
+        leg_model, model_name = model_name, "laserscan"
+    if model_name not in SENSOR_MODELS:
+        raise fail(f"{label} unknown sensor model {model_name!r} ({_suggest(model_name, SENSOR_MODELS)})")
+    model = SENSOR_MODELS[model_name]
+    if leg_model is not None:
+        if s.get("detector") != "boosted":
+            raise fail(f"{label} leg_model is for detector = \"boosted\"")
+        leg_model = Path(leg_model).expanduser()
+        leg_model = (leg_model if leg_model.is_absolute() else folder / leg_model).resolve()
+        if check_files and not leg_model.is_file():
+            raise fail(f"{label} leg model not found: {leg_model}")
     if check_files and kind in ("file", "rosbag", "mcap") and not path.exists():
         raise fail(f"{label} source file not found: {path}")
     topic = s.get("topic")
@@ -603,6 +618,7 @@ def _parse_sensor(s: dict[str, Any], i: int, folder: Path, fail: Fail, check_fil
         base_frame=s.get("base_frame", "base_link").lstrip("/"),
         protocol=protocol,
         detector=detector,
+        leg_model=leg_model,
         fmt=fmt,
     )
 

@@ -50,12 +50,17 @@ class Detector(Protocol):
     def detect(self, ranges: np.ndarray, angles: np.ndarray) -> Detection: ...
 
 
-def detect_many(detector: Detector, ranges: np.ndarray, angles: np.ndarray) -> list[Detection]:
+def detect_many(detector: Detector, ranges: np.ndarray, angles: np.ndarray,
+                stamps_ns: list[int] | None = None) -> list[Detection]:
     """Each row of a (B, beams) stack of one sensor's scans, in order; a detector that can
-    do a whole stack at once (BackgroundDetector.detect_many) does, any other one scan by scan."""
+    do a whole stack at once (BackgroundDetector.detect_many) does, any other one scan by
+    scan. A detector with `uses_stamps` (the boosted one: its mean-speed feature) gets each
+    scan's stamp too."""
     many = getattr(detector, "detect_many", None)
     if many is not None:
         return many(ranges, angles)
+    if stamps_ns is not None and getattr(detector, "uses_stamps", False):
+        return [detector.detect(r, angles, stamp_ns=int(t)) for r, t in zip(ranges, stamps_ns, strict=True)]
     return [detector.detect(r, angles) for r in ranges]
 
 
@@ -220,6 +225,7 @@ class BoostedDetector:
     """
 
     name = "boosted"
+    uses_stamps = True  # detect_many passes each scan's stamp_ns: mean speed needs the time between scans
 
     def __init__(self, model: Any | None = None, params: BoostedParams | None = None):
         from . import leg_features as lf

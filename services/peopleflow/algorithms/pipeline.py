@@ -97,7 +97,7 @@ class SensorStage:
         """A (B, beams) stack of this sensor's scans (one geometry) -> per scan its points in the
         site frame and its detection; --fast hands over a whole batch at once."""
         angles = self.angles(angle_min, angle_increment, ranges.shape[1])
-        dets = detect_many(self.detector, ranges, angles)
+        dets = detect_many(self.detector, ranges, angles, stamps_ns)
         bins, bin_inc = FreeSpace.bin_ranges(ranges, angle_increment)
         times = [self.t_ref(s) for s in stamps_ns]
         poses = [self.pose_at(t) for t in times] if self.mobile else [self.pose_at(0)] * len(dets)

@@ -215,6 +215,7 @@ class FlowGate:
 
 
 ServiceMain = Callable[[ServiceContext], Awaitable[int | None]]
+ENV_PROFILE_DIR = "PEOPLEFLOW_PROFILE_DIR"  # set: each service writes <dir>/<name>.prof (cProfile) when it ends
 
 
 async def _serve(site: Site, name: str, main: ServiceMain, options: ServiceOptions) -> int:
@@ -268,7 +269,16 @@ def run_service(site: Site, name: str, main: ServiceMain, options: ServiceOption
     # cycle: a young collection every 700 of them cost fusion 0.25 s of CPU per 30 minutes
     # of --fast replay, every 7,000 costs it a twentieth of that.
     gc.set_threshold(7000, 10, 10)
-    return asyncio.run(_serve(site, name, main, options or ServiceOptions()))
+    profile_dir = os.environ.get(ENV_PROFILE_DIR)
+    if not profile_dir:
+        return asyncio.run(_serve(site, name, main, options or ServiceOptions()))
+    import cProfile  # where a service's CPU goes (tools/bench_pipeline.py --profile)
+
+    with cProfile.Profile() as prof:
+        try:
+            return asyncio.run(_serve(site, name, main, options or ServiceOptions()))
+        finally:
+            prof.dump_stats(str(Path(profile_dir) / f"{name}.prof"))
 
 
 async def until_stopped(ctx: ServiceContext, *aws: Awaitable[Any]) -> None:
