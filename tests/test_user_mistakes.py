@@ -361,3 +361,14 @@ def test_two_runs_in_a_row_on_one_endpoint(posed_hall, tmp_path):
         assert r.returncode == 0, f"run {k + 1}: {r.stderr[-2000:]}"
     a, b = ((tmp_path / f"out{k}" / "tracks.csv").read_bytes() for k in range(2))
     assert a == b
+
+
+@pytest.mark.realdata
+def test_output_into_a_closed_pipe_ends_quietly(shared_data):
+    """`peopleflow inspect ... | head`: the reader goes away; no traceback, exit 141 like a shell tool."""
+    bags = sorted(str(p) for p in (shared_data / "leg_tracker").glob("*.bag"))
+    proc = subprocess.Popen([PEOPLEFLOW, "inspect", *bags], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # gone before the first write, as `head` is after its lines
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141, err
+    assert "Traceback" not in err and "Broken pipe" not in err, err
