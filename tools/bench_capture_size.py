@@ -7,18 +7,23 @@ its crowd; `--crowd` scales it), then runs `peopleflow run SITE --out OUT --fast
 
     old default   float32 scans + 5 Hz JSON scan mirrors   (foxglove_scan_hz = 5: before compact captures)
     default       float32 scans, no scan mirror             (today's default; the contract's capture)
-    compact       compact = true: scans and detections' free_ranges as delta-coded integer mm where lossless
+    compact       compact = true: scans as delta-coded integer mm and tracks as integer
+                  columns where lossless; detections without fused points and free space;
+                  no foreground and no Foxglove channels (io/scan_layout.py)
 
 and prints per channel group (scans, foxglove scan mirror, foxglove tf + people,
 detections, tracks, foreground, other) the compressed MB, the file's total, MB per hour
 and per day, the ratio to the old default, and the recorder's CPU seconds (from the run
-summary), all extrapolated to 30 minutes. A group's size is its messages compressed alone
-in 1 MiB chunks at the run's zstd level (an estimate: chunks mix channels); `records` is
-what the file holds beyond that (message headers, indexes, the mixing).
+summary), all extrapolated to 30 minutes; the compact run's groups of what it leaves out
+are 0. A group's size is its messages compressed alone in 1 MiB chunks at the run's zstd
+level (an estimate: chunks mix channels); `records` is what the file holds beyond that
+(message headers, indexes, the mixing). The detections group is split below the table
+into the detection lists and the fused points and free space (what compact leaves out).
 
 `--zstd-level` sets every run's level (default: the recorder's own, 1 under --fast, 3
 live); `--levels` adds compact runs at those levels (bytes and recorder CPU per level).
-Every compact capture's scans are checked to read back bit for bit as the default's. Then
+Every compact capture's scans and tracks are checked to read back bit for bit as the
+default's, and its exported CSVs (`peopleflow export --out`) to be the default run's. Then
 the recorder alone records the default run's messages in this process under each
 configuration (no bus; CPU s of all its threads, best of 3: the runs' own `cpu_s` moves
 with the machine's load), and the default run's scans are re-coded in each layout
@@ -195,6 +200,33 @@ def same_scans(a: Path, b: Path, sensors: list[str]) -> bool:
     return True
 
 
+def same_tracks(a: Path, b: Path) -> bool:
+    """The tracks messages of two captures, as their readers give them, byte for byte."""
+    def tracks(capture: Path) -> list[bytes]:
+        return [m.data for m in iter_raw(capture, report=None) if m.topic.endswith("/tracks")]
+    return tracks(a) == tracks(b)
+
+
+def same_csvs(a: Path, b: Path, folder: Path) -> bool:
+    """`peopleflow export --out` of capture b writes capture a's live CSVs."""
+    out = folder / f"export-{b.name}"
+    subprocess.run([*PEOPLEFLOW, "export", str(b), "--out", str(out)], check=True, capture_output=True)
+    return all((a / n).read_bytes() == (out / n).read_bytes() for n in ("tracks.csv", "events.csv", "detections.csv"))
+
+
+def detections_split(out: Path, level: int) -> tuple[int, int]:
+    """Compressed bytes of a capture's detections messages without and with their fused
+    points and free space (as the groups are measured)."""
+    lists, whole = [], []
+    for m in iter_raw(out, report=None):
+        if group_of(m.topic) == "detections":
+            msg = messages.decode(m.data, check=False)
+            whole.append(m.data)
+            lists.append(messages.encode({k: v for k, v in msg.items() if k not in scan_layout.TRIMMED["detections"]},
+                                         check=False))
+    return compressed(lists, level), compressed(whole, level)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--minutes", type=float, default=5.0, help="simulated minutes (default 5; 30 = the busy half hour)")
@@ -246,10 +278,15 @@ def main() -> int:
           + ", ".join(f"{name} {sizes['scans'] / max(1, scans):.0f}" for name, _l, _c, sizes, *_ in rows))
     sensors = ["hokuyo", "sick"]  # the hall preset's
     default_out = rows[1][6]
+    lists, whole = detections_split(default_out, base_level)
+    print(f"  default detections: {lists * scale / 1e6:.1f} MB of detection lists, {(whole - lists) * scale / 1e6:.1f} MB "
+          f"of fused points and free space (zstd {base_level}, per 30 min)")
     for name, *_rest, out in rows[2:]:
-        ok = same_scans(default_out, out, sensors)
-        print(f"  {name}: scans read back {'bit for bit as the default capture' if ok else 'DIFFERENT from the default capture'}")
-        if not ok:
+        checks = {"scans read back bit for bit": same_scans(default_out, out, sensors),
+                  "tracks read back byte for byte": same_tracks(default_out, out),
+                  "export --out writes the default run's CSVs": same_csvs(default_out, out, folder)}
+        print(f"  {name}: " + "; ".join(f"{what}: {'yes' if ok else 'NO'}" for what, ok in checks.items()))
+        if not all(checks.values()):
             return 1
     print(f"\nrecorder alone, in this process (no bus), recording the default run's messages: CPU s per 30 min "
           f"(best of 3; x{scale:g})")

@@ -134,7 +134,10 @@ class RecorderConfig:
     fsync: bool = False
     foxglove: bool = True  # write the Foxglove mirror channels (transforms, people; scans as below)
     foxglove_scan_hz: float = 0.0  # Foxglove scan mirror rate per sensor; 0: none (`export --foxglove` derives them)
-    compact: bool = False  # scans as delta-coded integer mm where lossless (io/scan_layout.py); breaks the float32 contract
+    # compact: keep what the site measured and concluded (scans as delta-coded integer mm, tracks as
+    # integer columns, where lossless), leave out what a replay recomputes (io/scan_layout.py);
+    # breaks the float32 contract
+    compact: bool = False
 
 
 @dataclass(frozen=True)

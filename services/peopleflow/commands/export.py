@@ -1,7 +1,9 @@
 """`peopleflow export CAPTURE --out DIR [--foxglove OUT.mcap]`: the CSVs, and a Foxglove file, from a capture.
 
 CAPTURE is an MCAP file or a capture folder (capture.mcap, capture-0001.mcap,
-... read in order), old (float32 scans) or compact (`[recorder] compact = true`).
+... read in order), old (float32 scans) or compact (`[recorder] compact = true`:
+no foreground, fused points, free space or Foxglove channels; everything this
+writes comes from what it keeps).
 
 `--out DIR` rewrites tracks.csv, events.csv, detections.csv: the rows are exactly
 those the recorder writes live, from the capture's tracks, event and detections
@@ -12,8 +14,8 @@ is mobile (or with `--mobile`).
 `--foxglove OUT.mcap` writes a Foxglove-ready MCAP (io/foxglove.py): every scan
 as foxglove.LaserScan, foxglove/tf from the attached site file's poses and the
 capture's calibration messages, foxglove/people from its tracks. The recorder
-no longer mirrors scans by default (`[recorder] foxglove_scan_hz`); this derives
-them, every one, at export time.
+no longer mirrors scans by default (`[recorder] foxglove_scan_hz`), and a compact
+recorder mirrors nothing; this derives them, every one, at export time.
 
 At least one of the two. A damaged capture is read up to the damage (reported on
 stderr). Exit status 0; 2 when CAPTURE is missing or not MCAP.

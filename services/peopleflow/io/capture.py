@@ -5,10 +5,13 @@
     for m in iter_raw("out/capture.mcap"):                     # RawMessage, payload bytes
         ...
 
-Readers hand out what crossed the bus: a scan (or detections message) the recorder
-stored compact (`[recorder] compact = true`: ranges as integer millimetres, delta
-coded, io/scan_layout.py) comes back as the float32 message it was made from, byte
-for byte, so old and compact captures read (and replay) alike.
+Readers hand out what crossed the bus: a scan or tracks message the recorder stored
+compact (`[recorder] compact = true`: ranges as integer millimetres, delta coded,
+tracks as integer columns, io/scan_layout.py) comes back as the message it was made
+from, byte for byte, so old and compact captures read (and replay) alike. What a
+compact capture leaves out (foreground messages, the fused points and free space of
+detections, the Foxglove mirrors) is not there to read: a replay of its scans
+recomputes it.
 
 Reading is a tolerant stream read, record by record, in file order (which is
 log-time order for the recorder's files): a file cut short by a crash (no
@@ -336,8 +339,9 @@ def read_capture(
     """(topic, decoded message, log_time_ns) for every msgpack message of a file or capture folder.
 
     Foxglove mirror channels (JSON) are left out. A message recorded compact
-    comes back as the message it was made from (float32 `ranges` of a scan,
-    `free_ranges` of detections, bit for bit: io/scan_layout.py). `kinds` keeps only those message kinds; `check=True`
+    comes back as the message it was made from (float32 `ranges` of a scan, the
+    `tracks` of a tracks message, bit for bit: io/scan_layout.py). `kinds` keeps only
+    those message kinds; `check=True`
     validates each message against its schema. A message that does not decode
     is counted in stats.bad and reported once per topic, and reading goes on.
     """

@@ -15,9 +15,11 @@ LaserScan, at the capture's log times. A recorded scan mirror was 8-11% of a cap
 of the simulated hall (zstd 1-3; 5 Hz of JSON per sensor, ~2,200 B a SICK scan after
 zstd) for data the capture already holds, so by default the recorder mirrors no scans
 (`foxglove_scan_hz = 0`; a rate, e.g. 5, mirrors at most that many per sensor and
-second, by message stamp). Transforms and people stay (2.4% of a default capture, 5%
-of a compact one: a scene of the hall's tracks is ~140 B after zstd), so a capture
-opened as it is still shows who was where (tools/bench_capture_size.py).
+second, by message stamp). Transforms and people stay (2.4% of a default capture: a
+scene of the hall's tracks is ~140 B after zstd), so a capture opened as it is still
+shows who was where (tools/bench_capture_size.py); a compact capture
+(`[recorder] compact = true`) has no Foxglove channel at all, and `export --foxglove`
+derives all three from its scans, tracks, calibration and attached site file.
 
 (The topics never end in `/<sensor-id>/scan`: that suffix is the contract's
 scan channel.) The LaserScan pose is the identity because the scan sits in its

@@ -4,17 +4,13 @@ Subscribes to `pf/<site>/**` and, for every sample:
 
 - writes the payload bytes as received (never re-encoded) to the channel of its
   key in the rotating capture (io/mcap_writer.py; log time = receive time,
-  publish time = the message's stamp_ns); with `[recorder] compact = true` a
-  scan (a detections message) is stored instead as its compact record
-  (io/scan_layout.py: `ranges` (`free_ranges`) as delta-coded integer
-  millimetres) when that gives the received payload back byte for byte, else as
-  received; those channels then have the schemas of schemas/capture-records/ and the
-  readers (io/capture.py) expand the records again,
+  publish time = the message's stamp_ns; a compact recorder leaves some out and
+  stores others compact: "Compact" below),
 - writes tracks.csv / events.csv / detections.csv rows from tracks, event and
   detections messages (io/csv_outputs.py),
 - writes the Foxglove mirror channels (io/foxglove.py): transforms and people;
   scans only with `foxglove_scan_hz` > 0 (`peopleflow export --foxglove` derives
-  them from any capture instead),
+  them from any capture instead; a compact recorder writes none),
 - acknowledges gated streams it consumes (`ctx.consumed`), so a --fast
   replay never outruns the capture.
 
@@ -36,9 +32,23 @@ never deleted, and the CSVs start over). Site `[recorder]`: flush_s, rotate_mb,
 rotate_s, retention_files, retention_days, retention_gb (config.RecorderConfig), and the raw keys
 `zstd_level` (default 1 with --fast, 3 otherwise), `chunk_mb` (1),
 `foxglove` (true), `foxglove_scan_hz` (0 = no scan mirror; a rate per sensor),
-`compact` (false), `fsync` (false). A compact recorder's status counts
-`compact_scans` / `float32_scans` (kept as received: not whole millimetres) and
-`compact_detections` / `float32_detections`.
+`compact` (false; see "Compact" below), `fsync` (false).
+
+Compact. With `[recorder] compact = true` the capture keeps what the site measured and
+what it concluded and leaves out the intermediates a replay of its scans recomputes
+exactly (io/scan_layout.py has the rule): compact keeps scans, odometry, calibration,
+background models, detections (positions, scores, legs), tracks, events, status;
+foreground, fused points, free space and the Foxglove mirrors are recomputed by a replay
+or `export --foxglove`. So the recorder stores no `foreground` message (each is still
+acknowledged to the flow control, as every message is: the run never waits on the
+recorder, and counted in `left_out`), stores `detections` without `points`, `free` and
+`free_ranges` (`trimmed_detections`), writes no Foxglove channel (whatever `foxglove` and
+`foxglove_scan_hz` say), and stores a scan (a tracks message) as its compact record
+(`ranges` as delta-coded integer millimetres, `tracks` as integer columns) when that gives
+the received payload back byte for byte, else as received (`compact_scans` /
+`float32_scans`, `compact_tracks` / `plain_tracks`); those channels have the schemas of
+schemas/capture-records/ and the readers (io/capture.py) expand the records again. The
+CSVs are written from the messages as received, as always.
 
 Exactly once. With every flush (and at each new file) the recorder saves a
 checkpoint, `recorder-state.json` beside the capture: the capture file and its
@@ -79,14 +89,14 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 from .. import clock, graph, messages
 from ..errors import UserError
 from ..io.csv_outputs import ROW_DECODERS, TABLES, CsvOutputs
 from ..io.foxglove import FoxgloveMirror
 from ..io.mcap_writer import CaptureWriter, ChannelSpec, bus_channel, roll_back
-from ..io.scan_layout import CODED, compact_channel, compact_payload
+from ..io.scan_layout import CODED, compact_channel, compact_payload, compact_rule, trimmed_payload
 from .base import ServiceContext
 
 DRAIN_QUIET_S = 0.2  # two of the reliable publishers' heartbeats (bus.HEARTBEAT_S): time to recover a lost last sample
@@ -106,6 +116,15 @@ _TOP_KINDS = {"detections": "detections", "tracks": "tracks", "calibration": "ca
               "events": "event", "status": "status", "flow": "flow", "end": "end"}
 
 
+class _Envelope(TypedDict):
+    kind: str
+    seq: int
+    stamp_ns: int
+
+
+_ENVELOPE = messages.typed_decoder(_Envelope)
+
+
 def kind_of_key(rel_key: str) -> str | None:
     """The message kind a key below pf/<site>/ carries by the layout in bus.py (None: unknown key)."""
     parts = rel_key.split("/")
@@ -121,7 +140,8 @@ class _Key:
     kind: str | None
     spec: ChannelSpec
     stream: str | None  # gated stream to acknowledge, if the recorder is one of its consumers
-    coded: bool = False  # a compact recorder stores this key's messages compact where lossless
+    compact: str = ""  # a compact recorder's rule for this key's messages: "code", "trim", "leave" or ""
+    decoder: Any = None  # typed decoder of the fields used (None: decode whole)
     seq: int = -1  # cursor: seq of the last message recorded on this key ...
     stamp: int = NEVER  # ... and the latest stamp_ns recorded on it
     reported: bool = False
@@ -172,8 +192,10 @@ class Recorder:
         self.compact = bool(cfg.compact)
         # a compact recorder's messages of the coded kinds (this process): stored compact / as received
         self.coded = {kind: [0, 0] for kind in CODED}
+        self.trimmed = 0  # ... of the trimmed kinds stored without the fields they leave out
+        self.left_out = 0  # ... of the kinds left out: not stored
         self.mirror: FoxgloveMirror | None = None
-        if cfg.foxglove:
+        if cfg.foxglove and not self.compact:
             poses = {s.id: (s.pose.x, s.pose.y, s.pose.yaw) for s in site.sensors if s.pose is not None}
             self.mirror = FoxgloveMirror(None, poses, scan_hz=max(0.0, cfg.foxglove_scan_hz))
         attachments = []
@@ -392,8 +414,12 @@ class Recorder:
         stream = graph.stream_of(rel)
         if "recorder" not in graph.consumers(self.ctx.site, stream, self.mode):
             stream = None
-        spec = compact_channel(topic, kind) if self.compact and kind is not None else None
-        k = _Key(topic, rel, kind, spec or bus_channel(topic, kind), stream, coded=spec is not None)
+        rule = compact_rule(kind) if self.compact else ""
+        spec = compact_channel(topic, kind) if rule else None
+        # what is used of a message: the CSV rows' fields, only the envelope of what is left
+        # out; the whole of what is stored compact (the rows are written from it too)
+        decoder = None if rule in ("code", "trim") else _ENVELOPE if rule == "leave" else ROW_DECODERS.get(kind)
+        k = _Key(topic, rel, kind, spec or bus_channel(topic, kind), stream, compact=rule, decoder=decoder)
         k.seq, k.stamp = self._cursors.pop(topic, (-1, NEVER))
         self._keys[topic] = k
         return k
@@ -417,7 +443,7 @@ class Recorder:
         for topic, payload in batch:
             k = keys.get(topic)
             msg, err = None, None
-            typed = ROW_DECODERS.get(k.kind) if k is not None else None
+            typed = k.decoder if k is not None else None
             if typed is not None:
                 try:
                     msg = typed(payload)
@@ -439,7 +465,9 @@ class Recorder:
                     if type(stamp) is not int or type(seq) is not int or type(kind) is not str:
                         err = "message lacks the envelope (kind, seq, stamp_ns)"
                         stamp = stamp if type(stamp) is int else 0
-            if err is None and seq <= k.seq and stamp <= k.stamp:
+            if k.compact == "leave" and err is None and kind == k.kind:
+                self.left_out += 1  # recomputed by a replay: not stored, still acknowledged below
+            elif err is None and seq <= k.seq and stamp <= k.stamp:
                 # In the capture already: re-delivered from a publisher's cache after a restart.
                 self.already += 1
                 if kind == "end":
@@ -451,8 +479,8 @@ class Recorder:
             else:
                 counted = False
                 stored = payload
-                if k.coded and err is None and kind == k.kind:
-                    stored = self._compact(k.kind, payload, msg if typed is None else None)
+                if k.compact and err is None and kind == k.kind:
+                    stored = self._compact(k, payload, msg if typed is None else None)
                 try:
                     self.writer.write(topic, stored, now, stamp if stamp > 0 else 0, k.spec)
                     self.messages += 1
@@ -483,21 +511,28 @@ class Recorder:
             ctx.flush_acks()
         if data_seen:
             self.last_data = time.monotonic()
-        if (self.messages + self.already + self.not_recorded) % COUNTER_EVERY < len(batch):
+        if (self.messages + self.already + self.not_recorded + self.left_out) % COUNTER_EVERY < len(batch):
             self.update_counters()
         self.tick()
 
-    def _compact(self, kind: str, payload: bytes, msg: dict[str, Any] | None) -> bytes:
-        """What a compact recorder stores of a message of a coded kind: its compact record
-        when that gives `payload` back byte for byte, else `payload` (msg: the payload
-        decoded whole, None when only typed fields were decoded)."""
+    def _compact(self, k: _Key, payload: bytes, msg: dict[str, Any] | None) -> bytes:
+        """What a compact recorder stores of a message of a coded kind (its compact record
+        when that gives `payload` back byte for byte) or of a trimmed kind (it without the
+        fields left out); else `payload` (msg: the payload decoded whole, None when only
+        typed fields were decoded)."""
         if msg is None:
             try:
                 msg = messages.decode(payload, check=False)
             except messages.MessageError:
                 msg = None
-        rec = compact_payload(payload, msg) if isinstance(msg, dict) else None
-        self.coded[kind][rec is None] += 1
+        if not isinstance(msg, dict):
+            return payload
+        if k.compact == "trim":
+            rec = trimmed_payload(msg)
+            self.trimmed += rec is not None
+        else:
+            rec = compact_payload(payload, msg)
+            self.coded[k.kind][rec is None] += 1
         return payload if rec is None else rec
 
     def _ended(self, k: _Key, msg: dict[str, Any]) -> None:
@@ -543,8 +578,9 @@ class Recorder:
             if n:
                 self.ctx.counters[name] = n
         if self.compact:
-            (cs, fs), (cd, fd) = self.coded["scan"], self.coded["detections"]
-            self.ctx.counters.update(compact_scans=cs, float32_scans=fs, compact_detections=cd, float32_detections=fd)
+            (cs, fs), (ct, ft) = self.coded["scan"], self.coded["tracks"]
+            self.ctx.counters.update(compact_scans=cs, float32_scans=fs, compact_tracks=ct, plain_tracks=ft,
+                                     trimmed_detections=self.trimmed, left_out=self.left_out)
         if self.paused:
             self.ctx.message = self._paused_message()
 
@@ -583,9 +619,10 @@ class Recorder:
         line = (f"recorder: {self.messages} messages ({self.bad} bad) in {self.files} file(s) in {self.out_dir}; "
                 f"rows: tracks {rows['tracks']}, events {rows['event']}, detections {rows['detections']}")
         if self.compact:
-            (cs, fs), (cd, fd) = self.coded["scan"], self.coded["detections"]
-            line += (f"; compact: {cs} scans ({fs} kept as float32: not whole mm), "
-                     f"{cd} detections ({fd} kept as received)")
+            (cs, fs), (ct, ft) = self.coded["scan"], self.coded["tracks"]
+            line += (f"; compact: {cs} scans ({fs} kept as float32: not whole mm), {ct} tracks ({ft} kept as "
+                     f"received), {self.trimmed} detections without points and free space; "
+                     f"{self.left_out} left out (foreground)")
         if self.already:
             line += f"; {self.already} re-delivered messages were recorded already"
         if self.not_recorded:
