@@ -151,10 +151,22 @@ def track_outs(n: int, seed: int = 0) -> list:
     return out
 
 
+def published(t, decimals: int = 4):
+    """A TrackOut as Tracker(out_decimals=4) reports it: every float rounded as numpy does."""
+    import dataclasses
+
+    def r(v: float) -> float:
+        return float(np.round(v, decimals)) + 0.0
+
+    return dataclasses.replace(t, x=r(t.x), y=r(t.y), vx=r(t.vx), vy=r(t.vy), heading=r(t.heading),
+                               legs=[(r(a), r(b)) for a, b in t.legs], first_x=r(t.first_x), first_y=r(t.first_y),
+                               last_x=r(t.last_x), last_y=r(t.last_y))
+
+
 def tracks_msg(n: int, seed: int = 0, ref_pose: list[float] | None = None, frame: int = 12345) -> dict:
     from peopleflow.stages import track_dict
 
-    trs = track_outs(n, seed)
+    trs = [published(t) for t in track_outs(n, seed)]
     return messages.make("tracks", "tracking", frame, T0, frame=frame, scan_seqs={"sick": 7, "hokuyo": 3},
                          tracks=[track_dict(t, ref_pose) for t in trs], ended=[4, 9])
 
@@ -193,7 +205,7 @@ def test_tracks_are_published_at_the_resolution_tracks_csv_prints():
     msg = tracks_msg(0)
     from peopleflow.stages import track_dict
 
-    msg["tracks"] = [track_dict(t, None) for t in trs]
+    msg["tracks"] = [track_dict(published(t), None) for t in trs]
     for d, t in zip(msg["tracks"], trs, strict=True):
         d["sx"], d["sy"] = round(t.first_x, TRACK_DECIMALS) + 0.0, round(t.first_y, TRACK_DECIMALS) + 0.0
     assert tracks_rows(msg, mobile=True) == tracks_rows(raw, mobile=True)

@@ -217,3 +217,20 @@ def test_parameters_reach_the_compiled_steps():
     late, early = first_report_and_end(TrackerParams(confirm_hits=8, delete_unseen_s=0.5))
     assert default[0] < late == 7  # 8 hits: reported from the 8th frame (index 7)
     assert early < default[1] and early - 19 <= 0.5 / 0.04 + 1  # ended within 0.5 s unseen
+
+
+def test_outputs_are_rounded_for_publishing_and_the_state_is_not():
+    frames = [[person(-3 + 1.1 * k * 0.04, 0.3 + 0.01 * k), person(2.0, -1.0 - 0.5 * k * 0.04)] for k in range(120)]
+    fine = run(Tracker(), frames)
+    published = run(Tracker(out_decimals=4), frames)
+    seen = 0
+    for (fr, fe), (pr, pe) in zip(fine, published, strict=True):
+        assert [t.id for t in fr] == [t.id for t in pr] and [t.id for t in fe] == [t.id for t in pe]
+        for a, b in zip(fr + fe, pr + pe, strict=True):
+            for name in ("x", "y", "vx", "vy", "heading", "first_x", "first_y", "last_x", "last_y"):
+                va, vb = getattr(a, name), getattr(b, name)
+                assert vb == float(np.round(va, 4)) + 0.0
+                assert vb != 0.0 or math.copysign(1.0, vb) > 0  # never -0.0
+                assert abs(va - vb) <= 0.5e-4 + 1e-12
+            seen += 1
+    assert seen > 100

@@ -369,27 +369,27 @@ def free_of(msg: DetectionsFrame) -> list[FreeSpace]:
 
 
 # A track's floats are published at the resolution tracks.csv prints (io/csv_outputs.py:
-# 4 decimals, 0.1 mm, 0.1 mm/s, 1e-4 rad): '%.4f' of round(v, 4) is '%.4f' of v, so the
-# CSVs are what they were, and a compact capture stores each as a whole number of 1e-4
-# (io/scan_layout.py). `+ 0.0` turns -0.0 into 0.0 (the CSV prints both as 0.0000).
+# 4 decimals, 0.1 mm, 0.1 mm/s, 1e-4 rad), so the CSVs are what they were and a compact
+# capture stores each as a whole number of 1e-4 (io/scan_layout.py). The tracker rounds a
+# frame's outputs in one numpy call (Tracker(out_decimals=...)): per value in Python it
+# cost the tracking service a quarter of its CPU.
 TRACK_DECIMALS = 4
 
 
 def track_dict(tr: TrackOut, ref_pose: list[float] | None) -> dict[str, Any]:
     from .algorithms.fusion import inverse_pose
 
-    r, k = round, TRACK_DECIMALS
     d: dict[str, Any] = {
-        "id": tr.id, "x": r(tr.x, k) + 0.0, "y": r(tr.y, k) + 0.0, "vx": r(tr.vx, k) + 0.0, "vy": r(tr.vy, k) + 0.0,
-        "heading": r(tr.heading, k) + 0.0, "state": tr.state, "age": tr.age, "hits": tr.hits, "coasting": tr.coasting,
+        "id": tr.id, "x": tr.x, "y": tr.y, "vx": tr.vx, "vy": tr.vy, "heading": tr.heading, "state": tr.state,
+        "age": tr.age, "hits": tr.hits, "coasting": tr.coasting,
         # legs: [x, y] pairs, written as msgpack arrays
-        "legs": [[r(x, k) + 0.0, r(y, k) + 0.0] for x, y in tr.legs],
-        "first_ns": tr.first_ns, "first_x": r(tr.first_x, k) + 0.0, "first_y": r(tr.first_y, k) + 0.0,
-        "last_ns": tr.last_ns, "last_x": r(tr.last_x, k) + 0.0, "last_y": r(tr.last_y, k) + 0.0,
+        "legs": [[x, y] for x, y in tr.legs],
+        "first_ns": tr.first_ns, "first_x": tr.first_x, "first_y": tr.first_y,
+        "last_ns": tr.last_ns, "last_x": tr.last_x, "last_y": tr.last_y,
     }
     if ref_pose is not None:
         sx, sy = inverse_pose(np.array([[tr.x, tr.y]]), *ref_pose)[0]
-        d["sx"], d["sy"] = r(float(sx), k) + 0.0, r(float(sy), k) + 0.0
+        d["sx"], d["sy"] = round(float(sx), TRACK_DECIMALS) + 0.0, round(float(sy), TRACK_DECIMALS) + 0.0
     return d
 
 
@@ -400,7 +400,7 @@ class TrackingStage:
         from .algorithms.fusion import visible
         from .algorithms.tracker import Tracker
 
-        self.tracker = Tracker(params.tracking, params.clustering)
+        self.tracker = Tracker(params.tracking, params.clustering, out_decimals=TRACK_DECIMALS)
         self._visible = visible
         self.seq = 0
         self.tracks_now = 0

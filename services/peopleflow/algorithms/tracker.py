@@ -737,7 +737,11 @@ def assign(pairs: np.ndarray, competing: bool, shape: tuple[int, int],
 
 
 class Tracker:
-    def __init__(self, params: TrackerParams | None = None, cluster: ClusterParams | None = None):
+    def __init__(self, params: TrackerParams | None = None, cluster: ClusterParams | None = None,
+                 out_decimals: int | None = None):
+        # out_decimals: the reported floats rounded to that many decimals (the state is not),
+        # for a publisher with a fixed resolution (stages.TRACK_DECIMALS)
+        self.out_decimals = out_decimals
         # scipy.optimize takes 0.4 s to import: paid by the processes that track, not by every
         # importer of the tracker's parameters (fusion, the CLI)
         from scipy.optimize import linear_sum_assignment
@@ -795,11 +799,13 @@ class Tracker:
                                                             assign(pairs, competing, (nr, nc), lsa), self.next_id, p)
         vis = visible(F[unseen, TrackF.PX:TrackF.PY + 1]) if visible is not None and unseen.size else np.zeros(unseen.size, np.bool_)
         fo, zo, nrep, self.n = _retire(F, Z, W, self.n, t, dt, unseen, np.ascontiguousarray(vis, dtype=np.bool_), self.t0_ns, p)
-        outs = self._outs(fo, zo)
+        outs = self._outs(fo, zo, self.out_decimals)
         return outs[:nrep], outs[nrep:]
 
     @staticmethod
-    def _outs(fo: np.ndarray, zo: np.ndarray) -> list[TrackOut]:
+    def _outs(fo: np.ndarray, zo: np.ndarray, decimals: int | None = None) -> list[TrackOut]:
+        if decimals is not None:  # one numpy call for the frame; + 0.0 makes -0.0 0.0
+            fo = np.round(fo, decimals) + 0.0
         # a row of each block unpacked in the order of OutF and OutI (checked where they are
         # declared): unpacking reads a row faster than indexing it with enum members
         return [
@@ -821,7 +827,7 @@ class Tracker:
         for q, r in enumerate(rows.tolist()):
             _report(self._F, self._Z, r, fo, zo, q, self.t0_ns or 0)
         self.n = 0
-        return self._outs(fo, zo)
+        return self._outs(fo, zo, self.out_decimals)
 
 
 def warm_up() -> None:
