@@ -7,6 +7,7 @@ import numpy as np
 
 from peopleflow.algorithms.detectors import (
     BackgroundDetector,
+    BoostedDetector,
     Detection,
     Detector,
     SegmentDetector,
@@ -78,10 +79,11 @@ def test_background_detector_learns_then_detects():
 def test_make_detector_picks_by_name():
     assert isinstance(make_detector("background"), BackgroundDetector)
     assert isinstance(make_detector("segments"), SegmentDetector)
+    assert isinstance(make_detector("boosted"), BoostedDetector)  # the shipped model
     try:
-        make_detector("boosted")
+        make_detector("boostd")
     except ValueError as e:
-        assert "boosted" in str(e)
+        assert "boostd" in str(e) and "boosted" in str(e)
     else:
         raise AssertionError("unknown detector accepted")
 
