@@ -139,3 +139,29 @@ def simulated_hall(folder: Path, seconds: float, prefix: str = "t", extra: str =
     site.write_text(re.sub(r'(?m)^name = "hall"$', f'name = "{unique_site_name(prefix)}"', site.read_text(), count=1)
                     + extra)
     return site
+
+
+def run_live_driven(site_path: Path, out: Path, err_path: Path, drive, wait_s: float):
+    """`peopleflow run SITE --out OUT` live on a bus of its own, stderr into err_path, while
+    `drive(endpoint, proc)` (a coroutine function: kill a service, fill a disk, ...) runs;
+    then the run may take wait_s to end by itself, else SIGTERM, then SIGKILL.
+    Returns (what drive returned, the run's exit status, its stderr)."""
+    import asyncio
+    import signal
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with err_path.open("w") as err_file:
+        proc = subprocess.Popen([PEOPLEFLOW, "run", str(site_path), "--out", str(out)], env=isolated_env(endpoint),
+                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err_file)
+        try:
+            result = asyncio.run(drive(endpoint, proc))
+            proc.wait(timeout=wait_s)
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+    return result, proc.returncode, err_path.read_text()

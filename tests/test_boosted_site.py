@@ -53,3 +53,10 @@ def test_model_path_on_a_text_log_asks_for_leg_model(tmp_path):
                                               "detector": "boosted"}]}
     with pytest.raises(SiteError, match="leg_model"):
         parse_site(raw, tmp_path / "site.toml", check_files=False)
+
+
+def test_the_site_file_knows_every_detector():
+    from peopleflow import config
+    from peopleflow.algorithms.detectors import DETECTORS
+
+    assert set(config.DETECTORS) == set(DETECTORS)  # two lists (config must not import numpy): one set

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from busutil import PEOPLEFLOW, free_port, isolated_env, simulated_hall
+from busutil import run_live_driven, simulated_hall
 from peopleflow import messages
 from peopleflow.bus import Bus
 from peopleflow.config import load_site
@@ -99,22 +99,11 @@ def test_a_recorder_killed_twice_records_every_message_once(tmp_path):
     site_path = simulate(tmp_path / "sim", SECONDS)
     site = load_site(site_path)
     out = tmp_path / "out"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    err_path = tmp_path / "run.stderr"
-    with err_path.open("w") as err_file:
-        proc = subprocess.Popen([PEOPLEFLOW, "run", str(site_path), "--out", str(out)], env=isolated_env(endpoint),
-                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err_file)
-        try:
-            seen = asyncio.run(kill_recorder_twice(site, endpoint, proc))
-            proc.wait(timeout=90)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-    err = err_path.read_text()
+    seen, rc, err = run_live_driven(site_path, out, tmp_path / "run.stderr",
+                                    lambda endpoint, proc: kill_recorder_twice(site, endpoint, proc), wait_s=90)
     print("\n".join(line for line in err.splitlines() if "recorder" in line))
     assert len(seen["kills"]) == 2 and len(seen["pids"]) == 3, f"the recorder was not killed and restarted twice: {seen}\n{err[-3000:]}"
-    assert proc.returncode == 0, err[-3000:]
+    assert rc == 0, err[-3000:]
     assert "Traceback" not in err, err[-3000:]
 
     # --- the capture set: every message once ---

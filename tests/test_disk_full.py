@@ -10,7 +10,6 @@ import asyncio
 import errno
 import os
 import re
-import signal
 import subprocess
 import time
 from collections import Counter
@@ -18,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from busutil import PEOPLEFLOW, free_port, isolated_env, simulated_hall
+from busutil import run_live_driven, simulated_hall
 from peopleflow import messages
 from peopleflow.bus import Bus
 from peopleflow.config import load_site
@@ -108,23 +107,8 @@ def test_a_full_disk_pauses_the_recorder_and_it_resumes_when_space_returns(tmp_p
         site_path = simulated_hall(tmp_path / "sim", SECONDS, "full", extra="\n[recorder]\nchunk_mb = 0.25\n")
         site = load_site(site_path)
         out = disk / "out"
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        err_path = tmp_path / "run.stderr"
-        with err_path.open("w") as err_file:
-            proc = subprocess.Popen([PEOPLEFLOW, "run", str(site_path), "--out", str(out)], env=isolated_env(endpoint),
-                                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err_file)
-            try:
-                seen = asyncio.run(fill_and_free(site, endpoint, disk, proc))
-                proc.wait(timeout=60)
-            finally:
-                if proc.poll() is None:
-                    proc.send_signal(signal.SIGTERM)
-                    try:
-                        proc.wait(timeout=30)
-                    except subprocess.TimeoutExpired:
-                        proc.kill()
-                        proc.wait()
-        err = err_path.read_text()
+        seen, rc, err = run_live_driven(site_path, out, tmp_path / "run.stderr",
+                                        lambda endpoint, proc: fill_and_free(site, endpoint, disk, proc), wait_s=60)
         print("\n".join(line for line in err.splitlines() if "recorder" in line))
         states = [s for _t, s, _m in seen]
         assert "degraded" in states, f"the recorder never said it stopped writing: {sorted(set(states))}\n{err[-3000:]}"
@@ -132,7 +116,7 @@ def test_a_full_disk_pauses_the_recorder_and_it_resumes_when_space_returns(tmp_p
         assert all("No space left on device" in m and "not recording" in m for m in paused), paused[:3]
         after = states[states.index("degraded"):]
         assert "running" in after, f"the recorder did not resume when space returned: {after[-5:]}\n{err[-3000:]}"
-        assert proc.returncode == 0, err[-3000:]
+        assert rc == 0, err[-3000:]
         assert "Traceback" not in err, err[-3000:]
         assert err.count("recording paused") == 1, err[-3000:]  # one line on stderr
         assert "recording resumed" in err

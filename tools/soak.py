@@ -62,7 +62,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def site_text(name: str, ports: dict[str, int], hours: float) -> str:
+def site_text(name: str, ports: dict[str, int]) -> str:
     out = [f'[site]\nname = "{name}"\n']
     for i, (sid, (_, model, _drift)) in enumerate(SENSORS.items()):
         extra = 'protocol = "cola-b"\n' if model.startswith("sick") else ""
@@ -169,7 +169,7 @@ def soak(hours: float, scale: float, out: Path) -> dict:
     ports = {sid: free_port() for sid in SENSORS}
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     site = out / "site.toml"
-    site.write_text(site_text(f"soak{os.getpid()}", ports, hours), encoding="utf-8")
+    site.write_text(site_text(f"soak{os.getpid()}", ports), encoding="utf-8")
     env = {**os.environ, "PEOPLEFLOW_BUS": endpoint,
            "PYTHONPATH": str(REPO / "services"), clock.ENV: clock.compressed(scale)}
     real_s = hours * 3600.0 / scale

@@ -52,16 +52,6 @@ def time_ns() -> int:
     return _WALL0 + int((time.time_ns() - _WALL0) * SCALE)
 
 
-def monotonic() -> float:
-    return monotonic_ns() / 1e9
-
-
 def wall() -> float:
     return time_ns() / 1e9
 
-
-def data_monotonic(real_monotonic_s: float) -> float:
-    """The data clock at a moment of the real monotonic clock (a scheduled send time)."""
-    if SCALE == 1.0:
-        return real_monotonic_s
-    return (_MONO0 + (real_monotonic_s * 1e9 - _MONO0) * SCALE) / 1e9

@@ -102,7 +102,7 @@ class DeviceClock:
         It counts data time (clock.py): in a soak the counter runs as much faster as the host's
         data clock does, so the drift and the wrap-arounds of days pass in minutes.
         """
-        elapsed = clock.data_monotonic(mono) - clock.data_monotonic(self.origin)
+        elapsed = (mono - self.origin) * clock.SCALE
         return int(self.start + max(0.0, elapsed) * self.rate * self.tps) % self.modulus
 
 
