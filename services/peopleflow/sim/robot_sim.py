@@ -104,10 +104,20 @@ def _touching(robot: DiffDrive, crowd: Crowd, world_segments: np.ndarray, circle
 
 
 def _add_target(crowd: Crowd, rs: RobotScenario) -> int:
-    """The person to follow, `ahead_m` in front of the robot, walking the target route."""
+    """The person to follow, `ahead_m` in front of the robot, walking the target route. Who of
+    the warm-up crowd stands between them, or as near in front of the robot, leaves first: a
+    user starts a follower behind its target with no one nearer ahead (the first target is the
+    nearest person ahead, interfaces.md section 4), not with someone standing at its bumper."""
     tg = rs.target
     assert tg is not None
     x, y, yaw = rs.start
+    dx, dy = crowd.pos[:crowd.n, 0] - x, crowd.pos[:crowd.n, 1] - y
+    ahead = dx * math.cos(yaw) + dy * math.sin(yaw)
+    side = -dx * math.sin(yaw) + dy * math.cos(yaw)
+    # the follower's window (+-30 deg, to 4 m) with a margin, up to just beyond the target
+    in_window = (ahead > 0.0) & (ahead < tg.ahead_m + 0.5) & (np.abs(side) < 0.3 + ahead * math.tan(math.radians(40)))
+    if in_window.any():
+        crowd._remove(~in_window)
     pos = np.array([x + tg.ahead_m * math.cos(yaw), y + tg.ahead_m * math.sin(yaw)])
     i = crowd._add(pos, yaw, tg.speed, -1, 0.0, list(tg.route), "east")
     crowd.vel[i] = 0.0  # standing, waiting for the robot, when it all starts
