@@ -263,3 +263,31 @@ def test_a_person_passing_the_target_leaves_it_followed_after_they_part():
     parted = [f.step(k * DT_NS, [at(1, walk(k), 0.0, 0.8)], NONE, FIXED, people=np.zeros((0, 3)))
               for k in range(40, 60)]  # parted for 0.8 s: followed again after part_s
     assert parted[-1].state == "follow" and parted[-1].target_id == 1 and not f.target.gone_id
+
+
+def test_a_track_missing_from_a_frame_or_two_is_still_the_target():
+    """The detector misses the target's legs in two frames: the tracker reports no track there
+    but keeps the id. The follower coasts, then follows the same id: no re-acquisition, no lapse."""
+    f = Follower(target_id=1)
+    frames = ([[at(1, walk(k), 0.0, 0.8)] for k in range(10)] + [[], []]
+              + [[at(1, walk(k), 0.0, 0.8)] for k in range(12, 20)])
+    c = [f.step(k * DT_NS, tracks, NONE, FIXED) for k, tracks in enumerate(frames)]
+    assert [x.state for x in c[10:12]] == ["coast", "coast"]
+    assert all(x.state == "follow" and x.target_id == 1 for x in c[12:])
+    assert f.reacquired == 0 and not f.target.gone_id
+
+
+def test_a_hidden_walker_is_looked_for_where_its_path_goes_not_where_its_gait_swung():
+    """A leg track's velocity swings with the gait: here 1.6 and 0 m/s in turn for a walker at
+    0.8 m/s, 1.6 in its last frame. Hidden for 1.5 s, the target is looked for where its path
+    says (at 0.8 m/s), and the new track there is taken; at 1.6 m/s it would be 1.2 m further."""
+    f = Follower(target_id=1)
+    for k in range(25):
+        f.step(k * DT_NS, [at(1, walk(k), 0.0, 1.6 if k % 2 == 0 else 0.0)], NONE, FIXED)
+    hidden = int(1.5e9 / DT_NS)
+    for k in range(25, 25 + hidden):
+        f.step(k * DT_NS, [], NONE, FIXED)
+    k = 25 + hidden
+    c = f.step(k * DT_NS, [at(5, walk(k), 0.05, 0.8)], NONE, FIXED)
+    assert c.target_id == 5 and c.state == "follow" and f.reacquired == 1
+    assert math.hypot(f.target.vx - 0.8, f.target.vy) < 0.1

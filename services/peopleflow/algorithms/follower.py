@@ -8,7 +8,10 @@ each step (`pose=`: the odometry frame of a mobile sensor, the site frame of a f
 one), else the pose it dead-reckons from its own commands (a closed loop that executes
 them). So "where the target was last seen" stays right while the robot turns to look.
 
-Identity. The target is followed by its track id. When that track ends, or jumps (the
+Identity. The target is followed by its track id; a track missing from a frame or two (the
+detector missed the legs) is coasted on, not given up, until lost_after_s. The target's
+velocity for predictions is the slope of its own path over the last second, not the track's
+latest estimate, which swings with the gait. When its track ends, or jumps (the
 tracker moved its id onto someone else), the follower does not take the nearest person:
 it re-acquires only a track it has not seen beside the target, that appears where the
 target is predicted to be (a gate that grows slowly with the time hidden), moving as
@@ -90,13 +93,19 @@ class FollowerParams:
     # identity
     jump_m: float = 0.8  # the target track moved this much further than predicted: not the same person
     predict_for_s: float = 2.0  # a hidden target is extrapolated at its speed this long at most
+    velocity_window_s: float = 1.0  # ... its velocity: the slope of its path over this long ...
+    velocity_min_span_s: float = 0.3  # ... once the path spans this (before: the track's own)
+    max_person_speed_mps: float = 2.0  # ... and never faster than this
     reacquire_gate_m: float = 0.5  # a new track this near the prediction may be the target ...
     reacquire_growth_mps: float = 0.5  # ... the gate growing this much per second hidden ...
-    # ... up to this (2.0 before: over 20 seeds of tools/follow_sim.py with contest_m 0.6, 1.2 m gives
-    # 6 runs with a wrong-target frame instead of 9 (0.388 in band instead of 0.397); 1.0 m: 6, 0.385)
-    reacquire_max_gate_m: float = 1.2
+    # ... up to this. With the target's velocity from its path (velocity_window_s) predictions
+    # land where it is, and a wide gate then takes others: over 40 seeds of tools/follow_sim.py
+    # 0.8 m and ambiguity_m 1.0 give 8 runs with a wrong-target frame and 1 collision with a
+    # person (0.432 in band), against 17 and 1 (0.460) with 1.2 m and 0.5 m, and 11 and 14
+    # (0.458) for the track's own velocity with 1.2 m and 0.5 m
+    reacquire_max_gate_m: float = 0.8
     reacquire_dv_mps: float = 1.0  # and its velocity within this of the target's last
-    ambiguity_m: float = 0.5  # another person within this of the candidate's distance: ambiguous, no one
+    ambiguity_m: float = 1.0  # another person within this of the candidate's distance: ambiguous, no one
     leg_width_tol_m: float = 0.06  # mean leg widths must agree this well (when both are known)
     # Contest: someone else this near the target's track (another track, or a person candidate of
     # the frame's detections: people the tracker has no track for, a passer-by half hidden by the
@@ -192,6 +201,7 @@ class _Memory:
     gone_id: bool = False  # its track ended or jumped: only re-acquisition brings it back
     contested: bool = False  # someone else was next to its track: verify it when they part
     clear_ns: int | None = None  # since when no one is next to it (the contest ends after part_s)
+    path: list[tuple[int, float, float]] = field(default_factory=list)  # its recent positions (t_ns, world x, y)
 
 
 @dataclass
@@ -205,6 +215,24 @@ class _Seen:
     y: float
     path: float = 0.0
     last_ns: int = 0
+
+
+def _walking_velocity(path: list[tuple[int, float, float]], track_v: tuple[float, float],
+                      p: FollowerParams) -> tuple[float, float]:
+    """The target's velocity from its own recent path (least-squares slope), not the track's
+    latest estimate: that one swings with the gait (0 to 1.8 m/s for a person walking at 0.9
+    in the simulator), and a prediction 2 s ahead on a swing lands metres off, where no
+    re-acquisition can find the target. At most max_person_speed_mps."""
+    vx, vy = track_v
+    if len(path) >= 3 and (path[-1][0] - path[0][0]) / 1e9 >= p.velocity_min_span_s:
+        t = np.array([q[0] for q in path], dtype=np.float64) / 1e9
+        t -= t.mean()
+        xy = np.array([(q[1], q[2]) for q in path])
+        vx, vy = (t @ (xy - xy.mean(axis=0))) / float(t @ t)
+    speed = math.hypot(vx, vy)
+    if speed > p.max_person_speed_mps:
+        vx, vy = vx * p.max_person_speed_mps / speed, vy * p.max_person_speed_mps / speed
+    return float(vx), float(vy)
 
 
 def choose_first(tracks: list[TrackView], p: FollowerParams) -> TrackView | None:
@@ -321,8 +349,11 @@ class Follower:
                 m.gone_id = True  # the id now belongs to someone else
                 m.others.add(m.id)
                 mine = None
-        elif not m.gone_id:
-            m.gone_id = True  # the track ended (or is missing): from now on, only re-acquisition
+        elif not m.gone_id and (t_ns - m.seen_ns) / 1e9 >= self.p.lost_after_s:
+            # a track missing from a frame is one the tracker did not match there (the detector
+            # missed the legs), not one that ended: it comes back with the same id. Only a track
+            # unseen until the target counts as lost has ended for the follower.
+            m.gone_id = True
         if mine is not None and self._contested(mine, tracks, people):
             m.contested, m.clear_ns = True, None
             return None  # who is who is uncertain: coast on the prediction until they part
@@ -383,7 +414,10 @@ class Follower:
         features = dict(old.features) if old is not None else {}
         features.update(t.features)
         others.discard(t.id)
-        return _Memory(t.id, wx, wy, vx, vy, t_ns, width, features, others)
+        path = [q for q in (old.path if old is not None else []) if (t_ns - q[0]) / 1e9 <= self.p.velocity_window_s]
+        path.append((t_ns, wx, wy))
+        vx, vy = _walking_velocity(path, (vx, vy), self.p)
+        return _Memory(t.id, wx, wy, vx, vy, t_ns, width, features, others, path=path)
 
     def _predicted(self, m: _Memory, t_ns: int) -> tuple[float, float]:
         dt = min(self.p.predict_for_s, max(0.0, (t_ns - m.seen_ns) / 1e9))
