@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import pytest
 
 from peopleflow.sim.closed_loop import run_follow, without_self
 from peopleflow.sim.robot_scene import follow_corridor
@@ -62,12 +63,13 @@ def test_a_short_closed_loop_run_follows_the_target():
     assert res.collisions_obstacles == 0
 
 
-def test_the_follower_follows_the_target_from_the_start_through_the_stages():
+@pytest.mark.parametrize("camera", [False, True], ids=["laser", "laser+camera"])
+def test_the_follower_follows_the_target_from_the_start_through_the_stages(camera: bool):
     """peopleflow's follower in the loop, the scan as the laser gives it (the robot's own frame
-    legs in it): it picks the target, not the chair row beside it, drives after it and keeps
-    it in the band most of the time, without taking anyone else for it."""
+    legs in it), with or without a camera: it picks the target, not the chair row beside it,
+    drives after it and keeps it in the band most of the time, without taking anyone else for it."""
     rs = follow_corridor(4)
-    res = run_follow(rs, 20.0, seed=4)
+    res = run_follow(rs, 20.0, seed=4, camera=camera)
     assert res.wrong_frames == 0 and res.collisions_obstacles == 0, res
     assert res.followed_s > 0.8 * (res.followed_s + res.lost_s), res
     assert res.in_band > 0.5 and max(res.distances) < 4.0, res

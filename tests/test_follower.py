@@ -291,3 +291,49 @@ def test_a_hidden_walker_is_looked_for_where_its_path_goes_not_where_its_gait_sw
     c = f.step(k * DT_NS, [at(5, walk(k), 0.05, 0.8)], NONE, FIXED)
     assert c.target_id == 5 and c.state == "follow" and f.reacquired == 1
     assert math.hypot(f.target.vx - 0.8, f.target.vy) < 0.1
+
+
+def looks(bw: float, bh: float, fw: float, fh: float) -> dict[str, float]:
+    return {"body_w": bw, "body_h": bh, "face_w": fw, "face_h": fh}
+
+
+TARGET_LOOKS = looks(0.45, 0.62, 0.15, 0.21)
+OTHER_LOOKS = looks(0.52, 0.55, 0.17, 0.24)  # about 2 spreads among adults off on each
+
+
+def walked_with_looks(f: Follower, frames: int = 25) -> None:
+    for k in range(frames):
+        f.step(k * DT_NS, [at(1, walk(k), 0.0, 0.8, features=TARGET_LOOKS)], NONE, FIXED)
+
+
+def test_a_new_track_that_looks_like_someone_else_is_not_the_target():
+    """Appearance (the camera's body and face sizes, learned while the target is followed)
+    rules out a new track where the target should be that does not look like it."""
+    f = Follower(target_id=1)
+    walked_with_looks(f)
+    k = 25 + 10  # hidden 0.4 s
+    for j in range(25, k):
+        f.step(j * DT_NS, [], NONE, FIXED)
+    c = f.step(k * DT_NS, [at(5, walk(k), 0.0, 0.8, features=OTHER_LOOKS)], NONE, FIXED)
+    assert c.target_id == 1 and c.state == "coast" and f.reacquired == 0
+    c = f.step((k + 1) * DT_NS, [at(6, walk(k + 1), 0.0, 0.8, features=TARGET_LOOKS)], NONE, FIXED)
+    assert c.target_id == 6 and c.state == "follow", "the one that looks like it is"
+
+
+def test_beside_someone_as_near_only_a_target_that_looks_like_itself_is_taken_back():
+    """Two new tracks about as near the prediction: without appearance no one is taken (who is
+    who is unclear); when one looks like the target and the other does not, the target is."""
+    def hidden_then(f: Follower, tracks: list[TrackView]):
+        for j in range(25, 35):
+            f.step(j * DT_NS, [], NONE, FIXED)
+        return f.step(35 * DT_NS, tracks, NONE, FIXED)
+
+    x = walk(35)
+    f = Follower(target_id=1)
+    walked_with_looks(f)
+    c = hidden_then(f, [at(5, x, 0.05, 0.8), at(6, x, -0.35, 0.8)])
+    assert c.target_id == 1 and c.state == "coast", "no appearance: ambiguous, no one"
+    f = Follower(target_id=1)
+    walked_with_looks(f)
+    c = hidden_then(f, [at(5, x, 0.05, 0.8, features=OTHER_LOOKS), at(6, x, -0.35, 0.8, features=TARGET_LOOKS)])
+    assert c.target_id == 6 and c.state == "follow"

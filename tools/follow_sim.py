@@ -7,6 +7,10 @@ seed and in total: the fraction of time the true distance is within 2.5 +- 0.5 m
 collisions, frames on which the target track was someone else (switch), lost time.
 
     .venv/bin/python tools/follow_sim.py [--seeds 20] [--duration 60] [--detector patterns|segments|boosted]
+                                         [--crowd F] [--camera]
+
+--camera: the robot has a stereo camera too (sim/camera_model.py): the tracks get the body
+and face sizes the vision stage would measure, and the follower recognises its target by them.
 """
 
 from __future__ import annotations
@@ -32,11 +36,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--detector", default=None, choices=("patterns", "segments", "boosted"),
                     help="default: a robot site's (patterns)")
     ap.add_argument("--crowd", type=float, default=1.0, help="factor on the arrival rate")
+    ap.add_argument("--camera", action="store_true", help="a stereo camera beside the laser (appearance features)")
     args = ap.parse_args(argv)
     results = []
     for seed in range(args.seeds):
         t0 = time.monotonic()
-        r = run_follow(follow_corridor(seed, crowd=args.crowd), args.duration, seed=seed, detector=args.detector)
+        r = run_follow(follow_corridor(seed, crowd=args.crowd), args.duration, seed=seed, detector=args.detector,
+                       camera=args.camera)
         results.append(r)
         span = r.frames and (r.followed_s + r.lost_s)
         print(f"seed {seed:3d}: in band {r.in_band:5.2f}  mean dist {r.mean_distance:5.2f} m  collisions "

@@ -40,6 +40,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..vision.features import Match, TargetModel, feature_vector
+
 
 @dataclass(frozen=True)
 class FollowerParams:
@@ -129,7 +131,15 @@ class FollowerParams:
     # predicted path by more than the verify gate). 0.5 s over 20 seeds of tools/follow_sim.py:
     # 12 runs with a wrong-target frame instead of 7 and 0.337 in band instead of 0.354: off
     part_s: float = 0.0
-    feature_rel_tol: float = 0.3  # each shared feature within this fraction
+    # Appearance (vision/features.py TargetModel: body and face sizes from a camera, leg widths;
+    # the paper's classification). A candidate whose features' match score is below
+    # feature_reject is not the target; one scoring at least feature_accept on at least
+    # feature_min_used features is, even beside someone nearly as near, when no one there
+    # scores above feature_reject; and after a contest a track scoring that well on
+    # feature_min_used features is the target even where its motion does not say so.
+    feature_reject: float = 0.01
+    feature_accept: float = 0.2
+    feature_min_used: int = 3
 
 
 @dataclass
@@ -202,6 +212,7 @@ class _Memory:
     contested: bool = False  # someone else was next to its track: verify it when they part
     clear_ns: int | None = None  # since when no one is next to it (the contest ends after part_s)
     path: list[tuple[int, float, float]] = field(default_factory=list)  # its recent positions (t_ns, world x, y)
+    model: TargetModel = field(default_factory=TargetModel)  # its appearance, learned while followed
 
 
 @dataclass
@@ -215,6 +226,14 @@ class _Seen:
     y: float
     path: float = 0.0
     last_ns: int = 0
+
+
+def appearance(t: TrackView) -> np.ndarray:
+    """A track's feature vector (vision/features.py FEATURES; NaN where not measured)."""
+    f = t.features
+    legs = tuple(t.leg_widths) + (math.nan, math.nan)
+    return feature_vector(f.get("body_w", math.nan), f.get("body_h", math.nan), f.get("face_w", math.nan),
+                          f.get("face_h", math.nan), legs[0], legs[1])
 
 
 def _walking_velocity(path: list[tuple[int, float, float]], track_v: tuple[float, float],
@@ -417,7 +436,9 @@ class Follower:
         path = [q for q in (old.path if old is not None else []) if (t_ns - q[0]) / 1e9 <= self.p.velocity_window_s]
         path.append((t_ns, wx, wy))
         vx, vy = _walking_velocity(path, (vx, vy), self.p)
-        return _Memory(t.id, wx, wy, vx, vy, t_ns, width, features, others, path=path)
+        model = old.model if old is not None else TargetModel()
+        model.learn(appearance(t))
+        return _Memory(t.id, wx, wy, vx, vy, t_ns, width, features, others, path=path, model=model)
 
     def _predicted(self, m: _Memory, t_ns: int) -> tuple[float, float]:
         dt = min(self.p.predict_for_s, max(0.0, (t_ns - m.seen_ns) / 1e9))
@@ -437,8 +458,11 @@ class Follower:
         if not cands:
             return None
         best = min(cands, key=lambda t: dist[t.id])
-        rival = min((d for i, d in dist.items() if i != best.id), default=math.inf)
-        if rival < dist[best.id] + p.ambiguity_m:
+        rivals = [t for t in tracks if t.id != best.id and dist[t.id] < dist[best.id] + p.ambiguity_m]
+        # beside someone nearly as near, only appearance tells: the target looks like itself
+        # and no one there looks like it
+        if rivals and not (self._recognised(m, best) and not any(
+                self._looks(m, t).score >= p.feature_reject or self._looks(m, t).features_used == 0 for t in rivals)):
             self.switches_refused += 1
             return None
         m.gone_id = False
@@ -464,6 +488,10 @@ class Follower:
         wx, wy = _to_world(pose, mine.x, mine.y)
         px, py = self._predicted(m, t_ns)
         vx, vy = _rotate(pose[2], mine.vx, mine.vy)
+        if self._unlike(m, mine):
+            return False
+        if self._recognised(m, mine):
+            return True
         return math.hypot(wx - px, wy - py) <= gate and math.hypot(vx - m.vx, vy - m.vy) <= p.verify_dv_mps
 
     def _alike(self, m: _Memory, t: TrackView, pose: Pose) -> bool:
@@ -474,11 +502,18 @@ class Follower:
         width = _mean(t.leg_widths)
         if width is not None and m.leg_width is not None and abs(width - m.leg_width) > p.leg_width_tol_m:
             return False
-        for k, v in t.features.items():
-            ref = m.features.get(k)
-            if ref is not None and abs(v - ref) > p.feature_rel_tol * max(abs(ref), 1e-9):
-                return False
-        return True
+        return not self._unlike(m, t)
+
+    def _looks(self, m: _Memory, t: TrackView) -> Match:
+        return m.model.match(appearance(t))
+
+    def _unlike(self, m: _Memory, t: TrackView) -> bool:
+        got = self._looks(m, t)
+        return got.features_used > 0 and got.score < self.p.feature_reject
+
+    def _recognised(self, m: _Memory, t: TrackView) -> bool:
+        got = self._looks(m, t)
+        return got.features_used >= self.p.feature_min_used and got.score >= self.p.feature_accept
 
     def _drop(self) -> None:
         self.target = None

@@ -28,6 +28,7 @@ target.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -36,6 +37,7 @@ import numpy as np
 
 from .. import jit, messages
 from ..io.records import Odom, Scan
+from . import camera_model
 from .robot import compose
 from .robot_scene import RobotScenario
 from .robot_sim import iter_robot_simulation
@@ -164,21 +166,29 @@ def default_follower() -> FollowerLike:
 
 
 def run_follow(rs: RobotScenario, duration_s: float, seed: int = 0, follower: FollowerLike | None = None,
-               detector: str | None = None) -> FollowResult:
-    """One closed-loop run (see the module docstring)."""
+               detector: str | None = None, camera: bool = False) -> FollowResult:
+    """One closed-loop run (see the module docstring). `camera`: the robot has a stereo camera
+    too (sim/camera_model.py): each frame's tracks get the appearance features the vision
+    stage would give them, from the camera's view of the frame before (a frame's latency)."""
     if rs.target is None:
         raise ValueError(f"scenario {rs.name!r} has no target person (use robot_scene.follow_corridor)")
     from ..algorithms.follower import TrackView
 
     follower = follower or default_follower()
     tracker = OnlineTracker(rs.robot.mount, float(rs.laser.range_max), detector)
-    state: dict[str, Any] = {"cmd": None, "tracks": []}
+    state: dict[str, Any] = {"cmd": None, "tracks": [], "seen": []}
+    camera_rng = np.random.default_rng(np.random.SeedSequence([seed, 31]))
 
     def controller(t_s: float, scan: Scan, odom: Odom) -> tuple[float, float]:
         got = tracker.step(scan, odom)
         tracks = got[1] if got is not None else []
         state["tracks"] = tracks
         views = [TrackView(t["id"], t["x"], t["y"], t["vx"], t["vy"]) for t in tracks]
+        if camera:
+            from ..services.vision import associate
+
+            for j, seen in associate(state["seen"], views).items():
+                views[j] = dataclasses.replace(views[j], features=dict(seen.features))
         pose = compose((odom.x, odom.y, odom.yaw), rs.robot.mount)
         obstacles = scan_points(scan)  # as recorded: the robot's own frame legs included (the follower's footprint)
         people = tracker.people if got is not None else np.zeros((0, 3))
@@ -192,6 +202,8 @@ def run_follow(rs: RobotScenario, duration_s: float, seed: int = 0, follower: Fo
     for fr in iter_robot_simulation(rs, duration_s, seed, controller):
         last = fr
         tr = fr.truth
+        if camera:
+            state["seen"] = camera_model.observe(tr, camera_rng, seed)
         is_t = tr["target"]
         if not is_t.any():
             if res.frames:
