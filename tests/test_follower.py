@@ -337,3 +337,26 @@ def test_beside_someone_as_near_only_a_target_that_looks_like_itself_is_taken_ba
     walked_with_looks(f)
     c = hidden_then(f, [at(5, x, 0.05, 0.8, features=OTHER_LOOKS), at(6, x, -0.35, 0.8, features=TARGET_LOOKS)])
     assert c.target_id == 6 and c.state == "follow"
+
+
+def test_tracks_get_the_leg_widths_of_their_own_detection():
+    from peopleflow.algorithms.follower import with_leg_widths
+
+    views = [at(1, 2.0, 0.0), at(2, 3.0, 1.0)]
+    got = with_leg_widths(views, np.array([[2.05, 0.02], [3.5, 1.0]]), [(0.12, 0.14), (0.2,)])
+    assert got[0].leg_widths == (0.12, 0.14)
+    assert got[1].leg_widths == (), "a detection 0.5 m off is someone else's"
+
+
+def test_the_follower_stage_learns_the_targets_leg_widths_from_the_detections():
+    """On the bus: a detections message's leg_widths reach the follower's target."""
+    from message_examples import examples
+    from peopleflow import messages
+    from peopleflow.stages import FollowerStage, decode_follow_tracks, decode_obstacles
+
+    ex = examples()
+    stage = FollowerStage(AT_ONCE, "sick", (0.0, 0.0, 0.0), target_id=7)
+    stage.on_detections(decode_obstacles(messages.encode(ex["detections"])))
+    (frame,) = stage.on_tracks(decode_follow_tracks(messages.encode(ex["tracks"])))
+    assert stage.follower.target is not None and stage.follower.target.id == 7
+    assert stage.follower.target.leg_width == pytest.approx(0.13)

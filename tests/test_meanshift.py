@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -200,3 +202,18 @@ def test_a_mode_of_up_to_eight_legs_gets_the_best_pairing():
                 n, cost = best(xy, 0.85)
                 assert len(pairs) == n
                 assert sum(float(np.hypot(*(xy[i] - xy[j]))) for i, j in pairs) == pytest.approx(cost)
+
+
+def test_each_leg_carries_its_width_to_the_person():
+    """A leg's width is the extent of its points (a laser sees the chord of the leg's arc);
+    the people of two legs carry both widths, in the order of their legs."""
+    def arc(cx: float, cy: float, r: float) -> np.ndarray:
+        a = np.linspace(math.pi - 1.2, math.pi + 1.2, 9)  # the side facing a sensor at the origin
+        return np.column_stack([cx + r * np.cos(a), cy + r * np.sin(a)])
+
+    pts = np.vstack([arc(3.0, 0.15, 0.05), arc(3.0, -0.15, 0.08)])
+    legs = sorted(cluster_legs(pts), key=lambda leg: leg.y)
+    chord = [2 * r * math.sin(1.2) for r in (0.08, 0.05)]
+    assert [leg.width for leg in legs] == pytest.approx(chord, abs=0.01)
+    (person,) = group_legs(legs)
+    assert sorted(person.leg_widths) == pytest.approx(sorted(chord), abs=0.01)

@@ -35,6 +35,7 @@ place toward where it was last seen, for at most search_for_s; then it is droppe
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -228,10 +229,29 @@ class _Seen:
     last_ns: int = 0
 
 
+OWN_DETECTION_M = 0.35  # a person detection this near a track is that track's
+
+
+def with_leg_widths(views: list[TrackView], people_xy: np.ndarray, widths: list[tuple[float, ...]]) -> list[TrackView]:
+    """The tracks of a frame with the widths of their legs: those of the frame's person
+    detection nearest each (sensor frame, within OWN_DETECTION_M; the detections' leg_widths)."""
+    xy = np.asarray(people_xy, dtype=np.float64).reshape(-1, 2)
+    if not len(xy):
+        return views
+    out = []
+    for v in views:
+        d = np.hypot(xy[:, 0] - v.x, xy[:, 1] - v.y)
+        j = int(np.argmin(d))
+        w = tuple(float(x) for x in widths[j] if math.isfinite(x)) if d[j] <= OWN_DETECTION_M else ()
+        out.append(dataclasses.replace(v, leg_widths=w) if w else v)
+    return out
+
+
 def appearance(t: TrackView) -> np.ndarray:
-    """A track's feature vector (vision/features.py FEATURES; NaN where not measured)."""
+    """A track's feature vector (vision/features.py FEATURES; NaN where not measured). Which
+    leg is left changes with every step, so the two widths go narrower first."""
     f = t.features
-    legs = tuple(t.leg_widths) + (math.nan, math.nan)
+    legs = tuple(sorted(t.leg_widths)) + (math.nan, math.nan)
     return feature_vector(f.get("body_w", math.nan), f.get("body_h", math.nan), f.get("face_w", math.nan),
                           f.get("face_h", math.nan), legs[0], legs[1])
 
@@ -504,15 +524,22 @@ class Follower:
             return False
         return not self._unlike(m, t)
 
-    def _looks(self, m: _Memory, t: TrackView) -> Match:
-        return m.model.match(appearance(t))
+    def _looks(self, m: _Memory, t: TrackView, camera_only: bool = False) -> Match:
+        x = appearance(t)
+        if camera_only:
+            x[4:] = math.nan
+        return m.model.match(x)
 
     def _unlike(self, m: _Memory, t: TrackView) -> bool:
         got = self._looks(m, t)
         return got.features_used > 0 and got.score < self.p.feature_reject
 
     def _recognised(self, m: _Memory, t: TrackView) -> bool:
-        got = self._looks(m, t)
+        # by the camera's sizes only: leg widths (one leg cluster, or both legs' points in one
+        # when they are close) rule people out but are too loose to say who someone is (over
+        # 40 seeds of tools/follow_sim.py --camera, counting them here: 10 runs with a
+        # wrong-target frame instead of 6)
+        got = self._looks(m, t, camera_only=True)
         return got.features_used >= self.p.feature_min_used and got.score >= self.p.feature_accept
 
     def _drop(self) -> None:

@@ -45,6 +45,7 @@ class Leg:
     n: int  # points
     score: float  # mean point score
     sensors: frozenset[str] = frozenset()
+    width: float = math.nan  # extent of its points (the diagonal of their box): the leg's chord
 
 
 @dataclass(slots=True)
@@ -55,6 +56,7 @@ class Person:
     legs: list[tuple[float, float]] = field(default_factory=list)
     sensors: frozenset[str] = frozenset()
     prior: int = -1  # index of the prior (track) that claimed these legs, -1 none
+    leg_widths: list[float] = field(default_factory=list)  # of the legs, in their order (NaN: unknown)
 
 
 def cluster_legs(
@@ -86,6 +88,12 @@ def cluster_legs_frames(
     cx = np.bincount(labels, xy[:, 0], minlength=k)
     cy = np.bincount(labels, xy[:, 1], minlength=k)
     ss = np.bincount(labels, sc, minlength=k)
+    # each leg's extent: the diagonal of its points' box (the chord of the arc a laser sees)
+    lo = np.full((k, 2), np.inf)
+    hi = np.full((k, 2), -np.inf)
+    np.minimum.at(lo, labels, xy)
+    np.maximum.at(hi, labels, xy)
+    wl = np.hypot(*(hi - lo).T).tolist()
     # which sensors saw each leg: one bincount per sensor name, not np.unique per leg
     names: dict[str, int] = {}
     so = np.full(len(xy), -1, dtype=np.int64)
@@ -109,7 +117,7 @@ def cluster_legs_frames(
         seen = sets.get(bits)
         if seen is None:
             seen = sets[bits] = frozenset(nm for b, nm in enumerate(order) if bits >> b & 1)
-        out[fl[i]].append(Leg(xl[i] / m, yl[i] / m, m, sl[i] / m, seen))
+        out[fl[i]].append(Leg(xl[i] / m, yl[i] / m, m, sl[i] / m, seen, wl[i]))
     return out
 
 
@@ -243,10 +251,11 @@ def _person(legs: list[Leg], members: list[int] | tuple[int, ...], p: ClusterPar
     """A person of one leg or two (what _split_modes and the priors make)."""
     if len(members) == 1:
         a = legs[members[0]]
-        return Person(float(a.x), float(a.y), float(p.one_leg_score * a.score), [(a.x, a.y)], a.sensors, prior)
+        return Person(float(a.x), float(a.y), float(p.one_leg_score * a.score), [(a.x, a.y)], a.sensors, prior,
+                      [float(a.width)])
     a, b = legs[members[0]], legs[members[1]]
     return Person(float((a.x + b.x) / 2), float((a.y + b.y) / 2), float(p.two_leg_score * ((a.score + b.score) / 2)),
-                  [(a.x, a.y), (b.x, b.y)], a.sensors | b.sensors, prior)
+                  [(a.x, a.y), (b.x, b.y)], a.sensors | b.sensors, prior, [float(a.width), float(b.width)])
 
 
 def group_legs(legs: list[Leg], p: ClusterParams | None = None, priors: np.ndarray | None = None) -> list[Person]:

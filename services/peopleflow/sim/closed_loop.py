@@ -87,6 +87,7 @@ class OnlineTracker:
         self.chain = Chain({"laser": stage}, "laser", (), self.params)
         self.poses: dict[int, tuple[float, float, float]] = {}  # stamp -> laser pose (odom frame)
         self.people = np.zeros((0, 3))  # the latest tracks frame's person candidates (x, y, score)
+        self.leg_widths: list[tuple[float, ...]] = []  # ... and the widths of each one's legs
 
     def step(self, scan: Scan, odom: Odom) -> tuple[int, list[dict]] | None:
         """Feed one scan (and the odometry at its stamp); the newest tracks frame that came
@@ -102,13 +103,15 @@ class OnlineTracker:
                 latest = messages.decode(payload, check=False)
             elif kind == "detections":
                 d = messages.decode(payload, check=False)
-                dets[int(d["stamp_ns"])] = np.array([(c["sx"], c["sy"], c["score"]) for c in d["detections"]
-                                                     if "sx" in c], dtype=np.float64).reshape(-1, 3)
+                own = [c for c in d["detections"] if "sx" in c]
+                dets[int(d["stamp_ns"])] = (np.array([(c["sx"], c["sy"], c["score"]) for c in own],
+                                                     dtype=np.float64).reshape(-1, 3),
+                                            [tuple(c.get("leg_widths", ())) for c in own])
         self.chain.published.clear()  # a long loop keeps nothing it has read
         if latest is None:
             return None
         stamp = int(latest["stamp_ns"])
-        self.people = dets.get(stamp, np.zeros((0, 3)))
+        self.people, self.leg_widths = dets.get(stamp, (np.zeros((0, 3)), []))
         yaw = self.poses.get(stamp, compose((odom.x, odom.y, odom.yaw), self.mount))[2]
         c, s = math.cos(yaw), math.sin(yaw)
         out = []
@@ -172,7 +175,7 @@ def run_follow(rs: RobotScenario, duration_s: float, seed: int = 0, follower: Fo
     stage would give them, from the camera's view of the frame before (a frame's latency)."""
     if rs.target is None:
         raise ValueError(f"scenario {rs.name!r} has no target person (use robot_scene.follow_corridor)")
-    from ..algorithms.follower import TrackView
+    from ..algorithms.follower import TrackView, with_leg_widths
 
     follower = follower or default_follower()
     tracker = OnlineTracker(rs.robot.mount, float(rs.laser.range_max), detector)
@@ -184,6 +187,8 @@ def run_follow(rs: RobotScenario, duration_s: float, seed: int = 0, follower: Fo
         tracks = got[1] if got is not None else []
         state["tracks"] = tracks
         views = [TrackView(t["id"], t["x"], t["y"], t["vx"], t["vy"]) for t in tracks]
+        if got is not None:
+            views = with_leg_widths(views, tracker.people[:, :2], tracker.leg_widths)
         if camera:
             from ..services.vision import associate
 
