@@ -159,6 +159,9 @@ def test_vision_gives_a_measured_person_to_the_track_nearest_in_bearing(tmp_path
     assert views[0].features == {} and views[2].features == {}
     assert views[1].features.keys() == {"face_w", "face_h"}
     assert 0.15 < views[1].features["face_w"] < 0.4 and math.isclose(views[1].features["face_w"], views[1].features["face_h"], rel_tol=0.1)
+    # ... and where the camera saw it, for the follower to fuse with the laser's position
+    assert views[0].vision_xy is None and views[1].vision_xy is not None
+    assert math.hypot(views[1].vision_xy[0] - 1.5, views[1].vision_xy[1] - 0.05) < 0.3
     assert vision.attach(2_000_000_000, [near])[0].features == {}, "an image 1 s old says nothing"
 
 

@@ -360,3 +360,22 @@ def test_the_follower_stage_learns_the_targets_leg_widths_from_the_detections():
     (frame,) = stage.on_tracks(decode_follow_tracks(messages.encode(ex["tracks"])))
     assert stage.follower.target is not None and stage.follower.target.id == 7
     assert stage.follower.target.leg_width == pytest.approx(0.13)
+
+
+def test_laser_and_camera_positions_are_fused_by_their_errors():
+    """Stereo's range error grows with the square of the range, its bearing error is small:
+    near (1 m: stereo to about a centimetre), the camera's position counts more than the
+    laser's; far, the laser decides the range while the camera still pulls across the line
+    of sight."""
+    from peopleflow.algorithms.follower import fuse_laser_vision
+
+    p = FollowerParams()
+    near = fuse_laser_vision((1.0, 0.0), (1.1, 0.0), p)
+    assert 1.06 < near[0] < 1.1, "near: mostly the camera's"
+    far = fuse_laser_vision((6.0, 0.0), (6.6, 0.1), p)
+    assert abs(far[0] - 6.0) < 0.02, "far: the laser's range"
+    assert 0.02 < far[1] < 0.09, "the camera's bearing still counts across the line of sight"
+    # the follower steers by the fused position
+    f = Follower(target_id=1)
+    c = f.step(0, [at(1, 1.0, 0.0, vision_xy=(1.1, 0.0))], NONE, FIXED)
+    assert c.range_m == pytest.approx(math.hypot(*fuse_laser_vision((1.0, 0.0), (1.1, 0.0), p)))

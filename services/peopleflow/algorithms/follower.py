@@ -139,6 +139,10 @@ class FollowerParams:
     # scores above feature_reject; and after a contest a track scoring that well on
     # feature_min_used features is the target even where its motion does not say so.
     feature_reject: float = 0.01
+    # Laser and camera positions of the target are fused (fuse_laser_vision) with these errors
+    laser_std_m: float = 0.05
+    stereo_range_std_1m_m: float = 0.012  # grows with the square of the range
+    vision_bearing_std_rad: float = 0.01
     feature_accept: float = 0.2
     feature_min_used: int = 3
 
@@ -154,6 +158,7 @@ class TrackView:
     vy: float = 0.0
     leg_widths: tuple[float, ...] = ()  # optional appearance features
     features: dict[str, float] = field(default_factory=dict)  # optional (vision: body/face size)
+    vision_xy: tuple[float, float] | None = None  # where a camera measured this person (sensor frame)
 
 
 @dataclass
@@ -227,6 +232,26 @@ class _Seen:
     y: float
     path: float = 0.0
     last_ns: int = 0
+
+
+def fuse_laser_vision(laser_xy: tuple[float, float], vision_xy: tuple[float, float],
+                      p: FollowerParams) -> tuple[float, float]:
+    """The target's position from the laser track and the camera's measurement of it, each
+    weighted by its covariance (the product of the two Gaussians): the laser's is round
+    (laser_std_m); stereo's is long along the line of sight, its range error growing with the
+    square of the range (stereo_range_std_1m_m at 1 m) and its bearing error small
+    (vision_bearing_std_rad). Near, the camera counts; far, the laser decides the range and
+    the camera helps only across it."""
+    lx, ly = laser_xy
+    vx, vy = vision_xy
+    r = max(math.hypot(vx, vy), 1e-3)
+    u = np.array([vx, vy]) / r  # along the line of sight
+    n = np.array([-u[1], u[0]])
+    sr, st = p.stereo_range_std_1m_m * r * r, p.vision_bearing_std_rad * r
+    inv_v = np.outer(u, u) / sr ** 2 + np.outer(n, n) / st ** 2
+    inv_l = np.eye(2) / p.laser_std_m ** 2
+    x = np.linalg.solve(inv_l + inv_v, inv_l @ np.array([lx, ly]) + inv_v @ np.array([vx, vy]))
+    return float(x[0]), float(x[1])
 
 
 OWN_DETECTION_M = 0.35  # a person detection this near a track is that track's
@@ -343,7 +368,10 @@ class Follower:
         if m is None:
             return self._command(t_ns, None, math.nan, math.nan, 0.0, 0.0, dt, "none")
         if seen is not None:
-            r, b = math.hypot(seen.x, seen.y), math.atan2(seen.y, seen.x)
+            x, y = seen.x, seen.y
+            if seen.vision_xy is not None:
+                x, y = fuse_laser_vision((x, y), seen.vision_xy, p)
+            r, b = math.hypot(x, y), math.atan2(y, x)
             away = (seen.vx * seen.x + seen.vy * seen.y) / max(r, 1e-6)
             v, w = self._law(r, b, obstacles, (seen.x, seen.y), away)
             return self._command(t_ns, m.id, r, b, v, w, dt, "follow")

@@ -207,6 +207,7 @@ class VisionStage:
 
     def attach(self, stamp: int, views: list[TrackView]) -> list[TrackView]:
         features: dict[int, dict[str, float]] = {}
+        where: dict[int, tuple[float, float]] = {}  # the camera's position of each (the nearest camera's)
         for kept in self.images.values():
             # frames come in stamp order: what is too old for this one is too old for the next
             while len(kept) > 1 and kept[0][0] < stamp - MAX_AGE_NS:
@@ -217,6 +218,8 @@ class VisionStage:
             for j, seen in associate(near[1], views).items():
                 if seen.features:
                     features.setdefault(j, {}).update(seen.features)
+                if j not in where or seen.range < math.hypot(*where[j]):
+                    where[j] = (seen.x, seen.y)
         self.counters["features_given"] += len(features)
-        return [dataclasses.replace(v, features={**v.features, **features[j]}) if j in features else v
-                for j, v in enumerate(views)]
+        return [dataclasses.replace(v, features={**v.features, **features.get(j, {})}, vision_xy=where.get(j))
+                if j in features or j in where else v for j, v in enumerate(views)]

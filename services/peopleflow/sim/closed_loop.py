@@ -193,7 +193,7 @@ def run_follow(rs: RobotScenario, duration_s: float, seed: int = 0, follower: Fo
             from ..services.vision import associate
 
             for j, seen in associate(state["seen"], views).items():
-                views[j] = dataclasses.replace(views[j], features=dict(seen.features))
+                views[j] = dataclasses.replace(views[j], features=dict(seen.features), vision_xy=(seen.x, seen.y))
         pose = compose((odom.x, odom.y, odom.yaw), rs.robot.mount)
         obstacles = scan_points(scan)  # as recorded: the robot's own frame legs included (the follower's footprint)
         people = tracker.people if got is not None else np.zeros((0, 3))
