@@ -196,3 +196,30 @@ def test_a_live_paced_camera_run_ends_by_itself(tmp_path):
     assert {row["t_ms"] for row in cmd} == frames, "a command per fused frame: the follower saw every tracks message"
     assert list(csv.DictReader((out / "tracks.csv").open())), "tracking saw the frames"
     assert f"vision: {IMAGES} images" in r.stderr, r.stderr[-2000:]
+
+
+def test_camshift_keeps_a_person_the_cascades_miss_for_a_few_pairs(tmp_path, monkeypatch):
+    """The cascades find the astronaut's face in the first pair and miss it in the next ones
+    (monkeypatched: as when a person turns or is half hidden): CamShift follows the box by its
+    colours, so the face is still measured, moved with the image, for CARRY_IMAGES pairs."""
+    from peopleflow.services import vision as vision_mod
+
+    calibration().save(tmp_path / "stereo.json")
+    cam = Camera("cam", "folder:x", "folder", tmp_path, None, tmp_path / "stereo.json", CameraPose(z=0.5), )
+    stage = VisionStage([cam], live=False)
+    ok = lambda img: cv2.imencode(".png", img)[1].tobytes()  # noqa: E731
+
+    def pair_msg(k: int, shift_px: int) -> dict:
+        left, right = (np.roll(img, shift_px, axis=1) for img in stereo_pair())
+        return {"camera": "cam", "stamp_ns": k, "data": ok(left), "right": ok(right), "format": "png"}
+
+    (first,) = stage.measure(pair_msg(1, 0))[2]
+    monkeypatch.setattr(vision_mod, "detect_faces", lambda *_a, **_k: [])
+    monkeypatch.setattr(vision_mod, "detect_upper_bodies", lambda *_a, **_k: [])
+    carried = [stage.measure(pair_msg(2 + k, -6 * (k + 1)))[2] for k in range(vision_mod.CARRY_IMAGES + 1)]
+    assert all(len(seen) == 1 for seen in carried[:-1]) and carried[-1] == []
+    kept = carried[0][0]
+    assert set(kept.features) == {"face_w", "face_h"}
+    assert math.isclose(kept.features["face_w"], first.features["face_w"], rel_tol=0.25)
+    # the image content moved left, so the face did: further to the robot's left (larger bearing)
+    assert first.bearing < kept.bearing < carried[2][0].bearing

@@ -5,7 +5,9 @@ Per image pair (an `image` message with `right`): rectify with the camera's ster
 calibration, find upper bodies and faces in the left image (vision/detect.py; a face
 inside a body box is that person's face, a face in no body box a person of its own),
 find each box again in the right image, and take its size (width, height in metres) and
-its centre (triangulated) from the two. The centre, in the camera frame (x right, y
+its centre (triangulated) from the two. Boxes the cascades found in earlier pairs but miss
+in this one are followed by CamShift on their colours for up to CARRY_IMAGES pairs and
+measured the same way (the cascades miss a person who turns or is half hidden). The centre, in the camera frame (x right, y
 down, z forward), goes into the reference laser's frame with the camera's `pose`
 (position, yaw of the optical axis). Each fused frame, the people of every camera's
 image nearest in time (within MAX_AGE_NS) are given to the tracks nearest in bearing
@@ -36,6 +38,7 @@ import numpy as np
 from ..algorithms.follower import TrackView
 from ..config import Camera, CameraPose
 from ..errors import UserError
+from ..vision.camshift import CamShiftTracker
 from ..vision.detect import Box, detect_faces, detect_upper_bodies, face_in_body, match_box
 from ..vision.stereo import StereoCalibration, box_size, triangulate
 
@@ -70,6 +73,65 @@ def camera_to_laser(pose: CameraPose, p: np.ndarray) -> tuple[float, float]:
     return pose.x + c * forward - s * left, pose.y + s * forward + c * left
 
 
+CARRY_IMAGES = 5  # a box missed by the cascades is followed by CamShift for at most this many pairs
+SAME_BOX_IOU = 0.3  # a CamShift window overlapping a detected box this much is that box
+
+
+@dataclass
+class Carried:
+    """A person's boxes (body, face) followed by CamShift since the cascades last found them."""
+
+    body: CamShiftTracker | None
+    face: CamShiftTracker | None
+    missed: int = 0  # pairs since the cascades found them
+
+
+def _iou(a: Box, b: Box) -> float:
+    ax, ay, aw, ah = a
+    bx, by, bw, bh = b
+    w = max(0, min(ax + aw, bx + bw) - max(ax, bx))
+    h = max(0, min(ay + ah, by + bh) - max(ay, by))
+    union = aw * ah + bw * bh - w * h
+    return w * h / union if union > 0 else 0.0
+
+
+def _tracker(img: np.ndarray, box: Box | None) -> CamShiftTracker | None:
+    if box is None:
+        return None
+    try:
+        t = CamShiftTracker(img, box)
+    except ValueError:
+        return None
+    return None if t.lost else t
+
+
+def _carry(carried: list[Carried], left: np.ndarray, found: list[tuple[Box | None, Box | None]]
+           ) -> list[tuple[Box | None, Box | None]]:
+    """The people the cascades found, plus those of earlier pairs they missed here whom
+    CamShift still follows (CamShift keeps the target in the image between detections: the
+    cascades miss a person who turns or is half hidden); `carried` becomes the trackers of
+    this pair's people."""
+    detected = [b for person in found for b in person if b is not None]
+    kept: list[Carried] = []
+    extra: list[tuple[Box | None, Box | None]] = []
+    for c in carried:
+        if c.missed + 1 > CARRY_IMAGES:
+            continue
+        boxes = []
+        for t in (c.body, c.face):
+            state = t.update(left) if t is not None else None
+            boxes.append(state.box if state is not None and state.found else None)
+        if all(b is None for b in boxes):
+            continue
+        if any(b is not None and any(_iou(b, d) >= SAME_BOX_IOU for d in detected) for b in boxes):
+            continue  # found again by the cascades: their box is the one
+        extra.append((boxes[0], boxes[1]))
+        kept.append(Carried(c.body if boxes[0] is not None else None, c.face if boxes[1] is not None else None,
+                            c.missed + 1))
+    carried[:] = kept + [Carried(_tracker(left, body), _tracker(left, face)) for body, face in found]
+    return found + extra
+
+
 def measure_box(calib: StereoCalibration, left: np.ndarray, right: np.ndarray,
                 box: Box) -> tuple[float, float, np.ndarray] | None:
     """(width_m, height_m, centre in the left camera frame) of a box of the left rectified image."""
@@ -84,8 +146,10 @@ def measure_box(calib: StereoCalibration, left: np.ndarray, right: np.ndarray,
 
 
 def measure_pair(calib: StereoCalibration, pose: CameraPose, left_bgr: np.ndarray,
-                 right_bgr: np.ndarray) -> list[Seen]:
-    """The people of one stereo pair (raw images), in the reference laser's frame."""
+                 right_bgr: np.ndarray, carried: list[Carried] | None = None) -> list[Seen]:
+    """The people of one stereo pair (raw images), in the reference laser's frame. `carried`
+    (the camera's CamShift trackers, updated in place): boxes of earlier pairs that the
+    cascades miss in this one are followed by their colours and measured all the same."""
     left, right = calib.rectify(left_bgr, right_bgr)
     # the cascades cost ~0.5 s on a 512 px image here: large images are searched at half size
     # (a face at 3 m is still ~25 px of a VGA half), the boxes measured at full size
@@ -101,6 +165,8 @@ def measure_pair(calib: StereoCalibration, pose: CameraPose, left_bgr: np.ndarra
         people.append((body, face_in_body(faces, body)))
     taken = {f for _, f in people if f is not None}
     people += [(None, f) for f in faces if f not in taken]
+    if carried is not None:
+        people = _carry(carried, left, people)
     out = []
     for body, face in people:
         features: dict[str, float] = {}
@@ -166,6 +232,7 @@ class VisionStage:
         self.ended: set[str] = set()
         self.counters = {"images": 0, "people_seen": 0, "features_given": 0, "unmeasured_images": 0}
         self._told: set[str] = set()
+        self.carried: dict[str, list[Carried]] = {}  # per camera: its people's CamShift trackers
 
     def measure(self, msg: dict[str, Any]) -> tuple[str, int, list[Seen]]:
         cid, stamp = str(msg["camera"]), int(msg["stamp_ns"])
@@ -181,7 +248,7 @@ class VisionStage:
             self._once(cid, f"follower: camera {cid}: images of {size[0]}x{size[1]} but the stereo calibration is of "
                             f"{calib.image_size[0]}x{calib.image_size[1]}; not measured")
             return cid, stamp, []
-        return cid, stamp, measure_pair(calib, self.cameras[cid].pose, left, right)
+        return cid, stamp, measure_pair(calib, self.cameras[cid].pose, left, right, self.carried.setdefault(cid, []))
 
     def _once(self, cid: str, line: str) -> None:
         if cid not in self._told:
