@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -169,10 +170,13 @@ def default_follower() -> FollowerLike:
 
 
 def run_follow(rs: RobotScenario, duration_s: float, seed: int = 0, follower: FollowerLike | None = None,
-               detector: str | None = None, camera: bool = False) -> FollowResult:
+               detector: str | None = None, camera: bool = False,
+               on_truth: Callable[[dict[str, np.ndarray]], None] | None = None) -> FollowResult:
     """One closed-loop run (see the module docstring). `camera`: the robot has a stereo camera
     too (sim/camera_model.py): each frame's tracks get the appearance features the vision
-    stage would give them, from the camera's view of the frame before (a frame's latency)."""
+    stage would give them, from the camera's view of the frame before (a frame's latency).
+    `on_truth`: called with each frame's truth after the follower's step (for diagnostics: a
+    follower told who the target is, to measure what identity costs)."""
     if rs.target is None:
         raise ValueError(f"scenario {rs.name!r} has no target person (use robot_scene.follow_corridor)")
     from ..algorithms.follower import TrackView, with_leg_widths
@@ -209,6 +213,8 @@ def run_follow(rs: RobotScenario, duration_s: float, seed: int = 0, follower: Fo
         tr = fr.truth
         if camera:
             state["seen"] = camera_model.observe(tr, camera_rng, seed)
+        if on_truth is not None:
+            on_truth(tr)
         is_t = tr["target"]
         if not is_t.any():
             if res.frames:
