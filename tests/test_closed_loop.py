@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from peopleflow.sim.closed_loop import run_follow, without_self
+from peopleflow.sim.closed_loop import run_follow
 from peopleflow.sim.robot_scene import follow_corridor
 
 
@@ -43,12 +43,6 @@ class NearestAhead:
         r, b = math.hypot(t.x, t.y), math.atan2(t.y, t.x)
         v = max(0.0, 0.8 * (r - 2.5) + max(0.0, t.vx)) * max(0.0, math.cos(b))
         return Cmd(t_ns, t.id, r, b, v, 1.5 * b)
-
-
-def test_without_self_drops_the_robots_own_frame_legs():
-    pts = np.array([[0.08, 0.22], [0.08, -0.22], [2.0, 0.0], [0.5, 1.0]])
-    kept = without_self(pts, (0.25, 0.0, 0.0), 0.35)
-    assert kept.tolist() == [[2.0, 0.0], [0.5, 1.0]]
 
 
 def test_a_short_closed_loop_run_follows_the_target():

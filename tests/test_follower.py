@@ -340,12 +340,18 @@ def test_beside_someone_as_near_only_a_target_that_looks_like_itself_is_taken_ba
 
 
 def test_tracks_get_the_leg_widths_of_their_own_detection():
-    from peopleflow.algorithms.follower import with_leg_widths
+    """The frame's person detections carry their legs' widths (person_rows): the target learns
+    those of the detection it is on, not those of one 0.5 m off (someone else's)."""
+    from peopleflow.algorithms.follower import person_rows
 
-    views = [at(1, 2.0, 0.0), at(2, 3.0, 1.0)]
-    got = with_leg_widths(views, np.array([[2.05, 0.02], [3.5, 1.0]]), [(0.12, 0.14), (0.2,)])
-    assert got[0].leg_widths == (0.12, 0.14)
-    assert got[1].leg_widths == (), "a detection 0.5 m off is someone else's"
+    people = person_rows(np.array([[2.05, 0.02], [3.5, 1.0]]), np.array([0.9, 0.9]), [(0.12, 0.14), (0.2,)])
+    assert people.shape == (2, 5) and math.isnan(people[1, 4])
+    f = Follower(target_id=1)
+    f.step(0, [at(1, 2.0, 0.0), at(2, 3.0, 1.0)], NONE, FIXED, people=people)
+    assert f.target.model.mean[4:].tolist() == pytest.approx([0.12, 0.14])
+    f = Follower(target_id=2)
+    f.step(0, [at(1, 2.0, 0.0), at(2, 3.0, 1.0)], NONE, FIXED, people=people)
+    assert f.target.model.count[4:].tolist() == [0, 0]
 
 
 def test_the_follower_stage_learns_the_targets_leg_widths_from_the_detections():
@@ -359,7 +365,7 @@ def test_the_follower_stage_learns_the_targets_leg_widths_from_the_detections():
     stage.on_detections(decode_obstacles(messages.encode(ex["detections"])))
     (frame,) = stage.on_tracks(decode_follow_tracks(messages.encode(ex["tracks"])))
     assert stage.follower.target is not None and stage.follower.target.id == 7
-    assert stage.follower.target.leg_width == pytest.approx(0.13)
+    assert stage.follower.target.model.mean[4:].tolist() == pytest.approx([0.12, 0.14])
 
 
 def test_laser_and_camera_positions_are_fused_by_their_errors():

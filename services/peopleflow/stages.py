@@ -69,9 +69,8 @@ def detections_message(seq: int, fr: FusedFrame, people: list, ref_pose: tuple[f
     for p in people:
         # legs: (x, y) tuples of floats, written as msgpack arrays like lists
         d: dict[str, Any] = {"x": p.x, "y": p.y, "score": p.score, "legs": p.legs, "sensors": sorted(p.sensors)}
-        widths = getattr(p, "leg_widths", ())
-        if widths and all(math.isfinite(w) for w in widths):
-            d["leg_widths"] = [round(float(w), 3) for w in widths]  # millimetres: as fine as a laser sees
+        if p.leg_widths and all(math.isfinite(w) for w in p.leg_widths):
+            d["leg_widths"] = [round(float(w), 3) for w in p.leg_widths]  # millimetres: as fine as a laser sees
         if ref_pose is not None:
             sx, sy = inverse_pose(np.array([[p.x, p.y]]), *ref_pose)[0]
             d["sx"], d["sy"] = float(sx), float(sy)
@@ -577,19 +576,21 @@ class FollowerStage:
         self.live = live
         self.seq = 0
         self.pending: list[FollowTracks] = []
-        # per frame: obstacle points, the reference pose, the person detections (site frame x, y,
-        # score) and the widths of each one's legs
-        self.obstacles: dict[int, tuple[Any, ...]] = {}
-        self.latest: tuple[Any, ...] = (None, None, None, None)
+        # per frame: obstacle points, the reference pose, the person detections (site frame:
+        # follower.person_rows)
+        self.obstacles: dict[int, tuple[np.ndarray | None, Pose | None, np.ndarray | None]] = {}
+        self.latest: tuple[np.ndarray | None, Pose | None, np.ndarray | None] = (None, None, None)
         self.newest_detections = -(1 << 62)  # stamp of the latest detections frame
         self.detections_ended = False
         self.held = 0  # frames with a target
 
     def on_detections(self, msg: ObstacleFrame) -> list[tuple[int, list[dict]]]:
         pose = tuple(msg.ref_pose) if msg.ref_pose is not None and len(msg.ref_pose) == 3 else None
-        people = np.array([[d.x, d.y, d.score] for d in msg.detections]).reshape(-1, 3)
-        widths = [tuple(d.leg_widths) for d in msg.detections]
-        entry = (obstacle_points(msg, self.reference), pose, people, widths)
+        from .algorithms.follower import person_rows
+
+        people = person_rows(np.array([[d.x, d.y] for d in msg.detections]), np.array([d.score for d in msg.detections]),
+                             [d.leg_widths for d in msg.detections])
+        entry = (obstacle_points(msg, self.reference), pose, people)
         self.obstacles[msg.stamp_ns] = entry
         self.latest = entry
         self.newest_detections = max(self.newest_detections, msg.stamp_ns)
@@ -617,7 +618,7 @@ class FollowerStage:
             if entry is None:
                 if not (self.live or self.detections_ended or self.newest_detections > tm.stamp_ns):
                     break  # its detections are still on the way
-                entry = self.latest if self.live else (None, None, None, None)
+                entry = self.latest if self.live else (None, None, None)
             self.pending.pop(0)
             for t in [t for t in self.obstacles if t <= tm.stamp_ns]:
                 del self.obstacles[t]
@@ -625,7 +626,7 @@ class FollowerStage:
         return out
 
     def _frame(self, tm: FollowTracks, obstacles: np.ndarray | None, ref_pose: Pose | None,
-               people: np.ndarray | None, widths: list[tuple[float, ...]] | None = None) -> list[dict]:
+               people: np.ndarray | None) -> list[dict]:
         from .algorithms.follower import TrackView
 
         pose = self.fixed_pose if self.fixed_pose is not None else ref_pose
@@ -647,12 +648,9 @@ class FollowerStage:
             views = self.features(tm.stamp_ns, views)
         rivals = None  # the frame's person detections in the sensor frame: rivals for the target's identity
         if people is not None and pose is not None:
-            from .algorithms.follower import with_leg_widths
             from .algorithms.fusion import inverse_pose
 
-            rivals = np.column_stack([inverse_pose(people[:, :2], *pose), people[:, 2]])
-            if widths is not None and len(widths) == len(rivals):
-                views = with_leg_widths(views, rivals[:, :2], widths)
+            rivals = np.column_stack([inverse_pose(people[:, :2], *pose), people[:, 2:]])
         cmd = self.follower.step(tm.stamp_ns, views, pts, pose, people=rivals)
         held = cmd.target_id is not None
         self.held += held

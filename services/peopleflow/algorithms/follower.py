@@ -109,7 +109,11 @@ class FollowerParams:
     reacquire_max_gate_m: float = 0.8
     reacquire_dv_mps: float = 1.0  # and its velocity within this of the target's last
     ambiguity_m: float = 1.0  # another person within this of the candidate's distance: ambiguous, no one
-    leg_width_tol_m: float = 0.06  # mean leg widths must agree this well (when both are known)
+    # mean leg widths must agree this well with the last measured (when both are known): a
+    # test on top of the appearance model's, which learns the widths' spread and so grows
+    # tolerant of a leg cluster that at times holds both legs (without it, over 40 seeds of
+    # tools/follow_sim.py --camera: 9 runs with a wrong-target frame instead of 7)
+    leg_width_tol_m: float = 0.06
     # Contest: someone else this near the target's track (another track, or a person candidate of
     # the frame's detections: people the tracker has no track for, a passer-by half hidden by the
     # target) and who is who is uncertain: the tracker's id slides onto the other person as their
@@ -139,12 +143,12 @@ class FollowerParams:
     # scores above feature_reject; and after a contest a track scoring that well on
     # feature_min_used features is the target even where its motion does not say so.
     feature_reject: float = 0.01
+    feature_accept: float = 0.2
+    feature_min_used: int = 3
     # Laser and camera positions of the target are fused (fuse_laser_vision) with these errors
     laser_std_m: float = 0.05
     stereo_range_std_1m_m: float = 0.012  # grows with the square of the range
     vision_bearing_std_rad: float = 0.01
-    feature_accept: float = 0.2
-    feature_min_used: int = 3
 
 
 @dataclass
@@ -210,8 +214,7 @@ class _Memory:
     vx: float
     vy: float
     seen_ns: int
-    leg_width: float | None
-    features: dict[str, float]
+    leg_width: float | None  # the mean width of its legs when last measured
     others: set[int]  # tracks seen beside the target: other people, never the target
     lost_ns: int | None = None  # when it counted as lost (search started)
     gone_id: bool = False  # its track ended or jumped: only re-acquisition brings it back
@@ -254,22 +257,13 @@ def fuse_laser_vision(laser_xy: tuple[float, float], vision_xy: tuple[float, flo
     return float(x[0]), float(x[1])
 
 
-OWN_DETECTION_M = 0.35  # a person detection this near a track is that track's
-
-
-def with_leg_widths(views: list[TrackView], people_xy: np.ndarray, widths: list[tuple[float, ...]]) -> list[TrackView]:
-    """The tracks of a frame with the widths of their legs: those of the frame's person
-    detection nearest each (sensor frame, within OWN_DETECTION_M; the detections' leg_widths)."""
-    xy = np.asarray(people_xy, dtype=np.float64).reshape(-1, 2)
-    if not len(xy):
-        return views
-    out = []
-    for v in views:
-        d = np.hypot(xy[:, 0] - v.x, xy[:, 1] - v.y)
-        j = int(np.argmin(d))
-        w = tuple(float(x) for x in widths[j] if math.isfinite(x)) if d[j] <= OWN_DETECTION_M else ()
-        out.append(dataclasses.replace(v, leg_widths=w) if w else v)
-    return out
+def person_rows(xy: np.ndarray, score: np.ndarray, leg_widths: list) -> np.ndarray:
+    """A frame's person detections as the follower's `people` rows: x, y, score and the widths
+    of up to two legs (NaN where unknown)."""
+    widths = np.full((len(score), 2), np.nan)
+    for i, w in enumerate(leg_widths):
+        widths[i, :len(w[:2])] = w[:2]
+    return np.column_stack([np.asarray(xy, dtype=np.float64).reshape(-1, 2), score, widths])
 
 
 def appearance(t: TrackView) -> np.ndarray:
@@ -345,8 +339,10 @@ class Follower:
 
     def step(self, t_ns: int, tracks: list[TrackView], obstacles: np.ndarray, pose: Pose | None = None,
              people: np.ndarray | None = None) -> Command:
-        """One frame. `people` (optional, (N, 3) x, y, score in the sensor frame): the frame's
-        person candidates (detections), tracked or not, as rivals for the target's identity."""
+        """One frame. `people` (optional, (N, 3) x, y, score in the sensor frame, or (N, 5) with
+        the widths of two legs, NaN where unknown: `person_rows`): the frame's person candidates
+        (detections), tracked or not, as rivals for the target's identity; each track gets the
+        leg widths of its own detection (within own_m)."""
         p = self.p
         dt = 0.0 if self.t_ns is None else min(p.max_dt_s, max(0.0, (t_ns - self.t_ns) / 1e9))
         if pose is None:  # dead reckoning: the robot executed the last command for dt
@@ -357,6 +353,8 @@ class Follower:
         self.t_ns = t_ns
         if self.start_ns is None:
             self.start_ns = t_ns
+        if people is not None and np.ndim(people) == 2 and np.shape(people)[1] >= 5:
+            tracks = self._with_leg_widths(tracks, np.asarray(people, dtype=np.float64))
         seen = self._identify(t_ns, tracks, pose, people)
         m = self.target
         if m is not None:
@@ -478,15 +476,13 @@ class Follower:
         width = _mean(t.leg_widths)
         if width is None and old is not None:
             width = old.leg_width
-        features = dict(old.features) if old is not None else {}
-        features.update(t.features)
         others.discard(t.id)
         path = [q for q in (old.path if old is not None else []) if (t_ns - q[0]) / 1e9 <= self.p.velocity_window_s]
         path.append((t_ns, wx, wy))
         vx, vy = _walking_velocity(path, (vx, vy), self.p)
         model = old.model if old is not None else TargetModel()
         model.learn(appearance(t))
-        return _Memory(t.id, wx, wy, vx, vy, t_ns, width, features, others, path=path, model=model)
+        return _Memory(t.id, wx, wy, vx, vy, t_ns, width, others, path=path, model=model)
 
     def _predicted(self, m: _Memory, t_ns: int) -> tuple[float, float]:
         dt = min(self.p.predict_for_s, max(0.0, (t_ns - m.seen_ns) / 1e9))
@@ -508,13 +504,23 @@ class Follower:
         best = min(cands, key=lambda t: dist[t.id])
         rivals = [t for t in tracks if t.id != best.id and dist[t.id] < dist[best.id] + p.ambiguity_m]
         # beside someone nearly as near, only appearance tells: the target looks like itself
-        # and no one there looks like it
-        if rivals and not (self._recognised(m, best) and not any(
-                self._looks(m, t).score >= p.feature_reject or self._looks(m, t).features_used == 0 for t in rivals)):
+        # and everyone there is measured and looks unlike it
+        if rivals and not (self._recognised(m, best) and all(self._unlike(m, t) for t in rivals)):
             self.switches_refused += 1
             return None
         m.gone_id = False
         return best
+
+    def _with_leg_widths(self, tracks: list[TrackView], people: np.ndarray) -> list[TrackView]:
+        if not len(people):
+            return tracks
+        out = []
+        for t in tracks:
+            d = np.hypot(people[:, 0] - t.x, people[:, 1] - t.y)
+            j = int(np.argmin(d))
+            w = tuple(float(x) for x in people[j, 3:5] if math.isfinite(x)) if d[j] <= self.p.own_m else ()
+            out.append(dataclasses.replace(t, leg_widths=w) if w and not t.leg_widths else t)
+        return out
 
     def _contested(self, mine: TrackView, tracks: list[TrackView], people: np.ndarray | None) -> bool:
         """Someone else next to the target's track: another track, or a person candidate that is
@@ -524,7 +530,8 @@ class Follower:
             return True
         if people is None or not len(people):
             return False
-        c = np.asarray(people, dtype=np.float64).reshape(-1, 3)
+        c = np.asarray(people, dtype=np.float64)
+        c = c.reshape(-1, c.shape[-1] if c.ndim == 2 else 3)
         d = np.hypot(c[:, 0] - mine.x, c[:, 1] - mine.y)
         return bool(np.any((d > p.own_m) & (d < p.contest_m) & (c[:, 2] >= p.contest_min_score)))
 
@@ -539,7 +546,7 @@ class Follower:
         if self._unlike(m, mine):
             return False
         if self._recognised(m, mine):
-            return True
+            return True  # it looks like the target: whatever its motion says
         return math.hypot(wx - px, wy - py) <= gate and math.hypot(vx - m.vx, vy - m.vy) <= p.verify_dv_mps
 
     def _alike(self, m: _Memory, t: TrackView, pose: Pose) -> bool:

@@ -7,12 +7,12 @@ inside a body box is that person's face, a face in no body box a person of its o
 find each box again in the right image, and take its size (width, height in metres) and
 its centre (triangulated) from the two. Boxes the cascades found in earlier pairs but miss
 in this one are followed by CamShift on their colours for up to CARRY_IMAGES pairs and
-measured the same way (the cascades miss a person who turns or is half hidden). The centre, in the camera frame (x right, y
-down, z forward), goes into the reference laser's frame with the camera's `pose`
-(position, yaw of the optical axis). Each fused frame, the people of every camera's
-image nearest in time (within MAX_AGE_NS) are given to the tracks nearest in bearing
-(one person per track, within BEARING_GATE_RAD and RANGE_GATE_M), as
-TrackView.features: body_w, body_h, face_w, face_h (only what was measured).
+measured the same way (the cascades miss a person who turns or is half hidden). The
+centre, in the camera frame (x right, y down, z forward), goes into the reference laser's
+frame with the camera's `pose` (position, yaw of the optical axis). Each fused frame, the
+people of every camera's image nearest in time (within MAX_AGE_NS) are given to the tracks
+nearest in bearing (vision/seen.py `give`), as TrackView.features (body_w, body_h, face_w,
+face_h: only what was measured) and TrackView.vision_xy.
 
 It runs inside the follower service, not as a service of its own: its only user is the
 follower, so it needs no new message kind on the bus (the images are on it already, and
@@ -26,7 +26,6 @@ to measure in metres, so no features.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -40,30 +39,12 @@ from ..config import Camera, CameraPose
 from ..errors import UserError
 from ..vision.camshift import CamShiftTracker
 from ..vision.detect import Box, detect_faces, detect_upper_bodies, face_in_body, match_box
+from ..vision.seen import Seen, give
 from ..vision.stereo import StereoCalibration, box_size, triangulate
 
 MAX_AGE_NS = 200_000_000  # an image farther than this from a frame says nothing about its people
-BEARING_GATE_RAD = math.radians(8.0)  # about a person's width at 3 m
-RANGE_GATE_M = 1.0  # stereo range at a few metres is good to a few decimetres; a person behind is not the one
 DETECT_HALF_FROM_PX = 640  # images this wide or wider are searched for people at half size
 KEEP_IMAGES = 8  # live: measured images kept per camera (a frame uses the one nearest its stamp)
-
-
-@dataclass(frozen=True)
-class Seen:
-    """One person measured in an image, in the reference laser's frame."""
-
-    x: float
-    y: float
-    features: dict[str, float]
-
-    @property
-    def bearing(self) -> float:
-        return math.atan2(self.y, self.x)
-
-    @property
-    def range(self) -> float:
-        return math.hypot(self.x, self.y)
 
 
 def camera_to_laser(pose: CameraPose, p: np.ndarray) -> tuple[float, float]:
@@ -184,23 +165,6 @@ def measure_pair(calib: StereoCalibration, pose: CameraPose, left_bgr: np.ndarra
     return out
 
 
-def associate(people: Sequence[Seen], views: Sequence[TrackView]) -> dict[int, Seen]:
-    """track index -> the person given to it: the nearest pairs in bearing first, one each."""
-    pairs = []
-    for i, p in enumerate(people):
-        for j, t in enumerate(views):
-            d = abs(math.remainder(p.bearing - math.atan2(t.y, t.x), math.tau))
-            if d <= BEARING_GATE_RAD and abs(p.range - math.hypot(t.x, t.y)) <= RANGE_GATE_M:
-                pairs.append((d, i, j))
-    out: dict[int, Seen] = {}
-    used: set[int] = set()
-    for _d, i, j in sorted(pairs):
-        if i not in used and j not in out:
-            used.add(i)
-            out[j] = people[i]
-    return out
-
-
 def decode_image(data: bytes) -> np.ndarray | None:
     return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
 
@@ -273,20 +237,14 @@ class VisionStage:
         return all(cid in self.ended or self.newest.get(cid, -(1 << 62)) >= stamp for cid in self.images)
 
     def attach(self, stamp: int, views: list[TrackView]) -> list[TrackView]:
-        features: dict[int, dict[str, float]] = {}
-        where: dict[int, tuple[float, float]] = {}  # the camera's position of each (the nearest camera's)
+        images = []
         for kept in self.images.values():
             # frames come in stamp order: what is too old for this one is too old for the next
             while len(kept) > 1 and kept[0][0] < stamp - MAX_AGE_NS:
                 kept.pop(0)
             near = min(kept, key=lambda e: abs(e[0] - stamp), default=None)
-            if near is None or abs(near[0] - stamp) > MAX_AGE_NS:
-                continue
-            for j, seen in associate(near[1], views).items():
-                if seen.features:
-                    features.setdefault(j, {}).update(seen.features)
-                if j not in where or seen.range < math.hypot(*where[j]):
-                    where[j] = (seen.x, seen.y)
-        self.counters["features_given"] += len(features)
-        return [dataclasses.replace(v, features={**v.features, **features.get(j, {})}, vision_xy=where.get(j))
-                if j in features or j in where else v for j, v in enumerate(views)]
+            if near is not None and abs(near[0] - stamp) <= MAX_AGE_NS:
+                images.append(near[1])
+        views, given = give(views, images)
+        self.counters["features_given"] += given
+        return views

@@ -15,8 +15,8 @@ in metres). `observe(truth, rng)` gives those of one frame:
 - where: the range with that relative error too, the bearing to 0.01 rad.
 
 The closed loop (sim/closed_loop.py) gives the follower's tracks these features with the
-vision stage's own association (services/vision.py `associate`: nearest in bearing, one
-person per track), so a track on two people, or between them, gets whoever the camera
+vision stage's own association (vision/seen.py `give`: nearest in bearing, one person per
+track), so a track on two people, or between them, gets whoever the camera
 sees there, as a real camera would give it.
 """
 
@@ -43,7 +43,7 @@ def person_sizes(pid: int, seed: int = 0) -> tuple[float, float, float, float]:
 
 def observe(truth: dict[str, np.ndarray], rng: np.random.Generator, seed: int = 0) -> list:
     """The people the camera measures in one frame (services.vision.Seen, laser frame)."""
-    from ..services.vision import Seen
+    from ..vision.seen import Seen
 
     out = []
     for i in range(len(truth["pid"])):

@@ -12,10 +12,10 @@ driven by a follower. At every scan:
 2. the follower gets them: `follower.step(t_ns, tracks: list[TrackView], obstacles (N, 2)
    scan points in the sensor frame, pose=laser pose in the odometry frame) -> Command`
    (peopleflow.algorithms.follower.Follower by default; anything with that `step`), and
-   `people=` the frame's person candidates (detections: x, y, score, sensor frame); the
-   points are the whole scan, those on the robot itself (its frame legs) included, as a
-   robot's laser gives them: the follower ignores its own footprint (`without_self` is a
-   robot's self filter for a follower without one);
+   `people=` the frame's person candidates (detections, sensor frame: follower.person_rows,
+   x, y, score and leg widths); the points are the whole scan, those on the robot itself
+   (its frame legs) included, as a robot's laser gives them: the follower ignores its own
+   footprint;
 3. the robot executes (v, w) until the next scan (limits in robot.RobotParams).
 
 Metrics (`FollowResult`), over the frames while the target is in the scene: fraction of
@@ -28,7 +28,6 @@ target.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -87,17 +86,18 @@ class OnlineTracker:
         self.mount = mount
         self.chain = Chain({"laser": stage}, "laser", (), self.params)
         self.poses: dict[int, tuple[float, float, float]] = {}  # stamp -> laser pose (odom frame)
-        self.people = np.zeros((0, 3))  # the latest tracks frame's person candidates (x, y, score)
-        self.leg_widths: list[tuple[float, ...]] = []  # ... and the widths of each one's legs
+        self.people = np.zeros((0, 5))  # the latest tracks frame's person candidates (follower.person_rows)
 
     def step(self, scan: Scan, odom: Odom) -> tuple[int, list[dict]] | None:
         """Feed one scan (and the odometry at its stamp); the newest tracks frame that came
         out, as (stamp_ns, tracks with sx, sy and sensor-axes velocities), or None. The person
-        candidates of that frame's detections (sensor frame: x, y, score) are in `people`."""
+        candidates of that frame's detections (follower.person_rows, sensor frame) are in `people`."""
         self.poses[odom.stamp_ns] = compose((odom.x, odom.y, odom.yaw), self.mount)
         self.chain.add_odom("laser", odom)
         self.chain.add_scan("laser", scan)
         latest = None
+        from ..algorithms.follower import person_rows
+
         dets: dict[int, np.ndarray] = {}
         for kind, payload in self.chain.published:
             if kind == "tracks":
@@ -105,14 +105,14 @@ class OnlineTracker:
             elif kind == "detections":
                 d = messages.decode(payload, check=False)
                 own = [c for c in d["detections"] if "sx" in c]
-                dets[int(d["stamp_ns"])] = (np.array([(c["sx"], c["sy"], c["score"]) for c in own],
-                                                     dtype=np.float64).reshape(-1, 3),
-                                            [tuple(c.get("leg_widths", ())) for c in own])
+                dets[int(d["stamp_ns"])] = person_rows(np.array([(c["sx"], c["sy"]) for c in own]),
+                                                       np.array([c["score"] for c in own]),
+                                                       [c.get("leg_widths", ()) for c in own])
         self.chain.published.clear()  # a long loop keeps nothing it has read
         if latest is None:
             return None
         stamp = int(latest["stamp_ns"])
-        self.people, self.leg_widths = dets.get(stamp, (np.zeros((0, 3)), []))
+        self.people = dets.get(stamp, np.zeros((0, 5)))
         yaw = self.poses.get(stamp, compose((odom.x, odom.y, odom.yaw), self.mount))[2]
         c, s = math.cos(yaw), math.sin(yaw)
         out = []
@@ -131,17 +131,6 @@ def scan_points(scan: Scan) -> np.ndarray:
     r = scan.ranges.astype(np.float64)
     ok = np.isfinite(r)
     return np.column_stack([r[ok] * np.cos(a[ok]), r[ok] * np.sin(a[ok])])
-
-
-def without_self(points: np.ndarray, mount: tuple[float, float, float], radius: float, margin: float = 0.1) -> np.ndarray:
-    """Scan points (sensor frame) minus those on the robot itself: within the body's square
-    plus `margin` (the frame legs / footrests stick out of the body), as a robot's self
-    filter does. Without it, a follower sees its own footrests as an obstacle in its path."""
-    c, s = math.cos(mount[2]), math.sin(mount[2])
-    bx = mount[0] + c * points[:, 0] - s * points[:, 1]
-    by = mount[1] + s * points[:, 0] + c * points[:, 1]
-    lim = radius + margin
-    return points[~((np.abs(bx) <= lim) & (np.abs(by) <= lim))]
 
 
 @dataclass
@@ -179,7 +168,8 @@ def run_follow(rs: RobotScenario, duration_s: float, seed: int = 0, follower: Fo
     follower told who the target is, to measure what identity costs)."""
     if rs.target is None:
         raise ValueError(f"scenario {rs.name!r} has no target person (use robot_scene.follow_corridor)")
-    from ..algorithms.follower import TrackView, with_leg_widths
+    from ..algorithms.follower import TrackView
+    from ..vision.seen import give
 
     follower = follower or default_follower()
     tracker = OnlineTracker(rs.robot.mount, float(rs.laser.range_max), detector)
@@ -191,16 +181,11 @@ def run_follow(rs: RobotScenario, duration_s: float, seed: int = 0, follower: Fo
         tracks = got[1] if got is not None else []
         state["tracks"] = tracks
         views = [TrackView(t["id"], t["x"], t["y"], t["vx"], t["vy"]) for t in tracks]
-        if got is not None:
-            views = with_leg_widths(views, tracker.people[:, :2], tracker.leg_widths)
         if camera:
-            from ..services.vision import associate
-
-            for j, seen in associate(state["seen"], views).items():
-                views[j] = dataclasses.replace(views[j], features=dict(seen.features), vision_xy=(seen.x, seen.y))
+            views, _ = give(views, [state["seen"]])
         pose = compose((odom.x, odom.y, odom.yaw), rs.robot.mount)
         obstacles = scan_points(scan)  # as recorded: the robot's own frame legs included (the follower's footprint)
-        people = tracker.people if got is not None else np.zeros((0, 3))
+        people = tracker.people if got is not None else np.zeros((0, 5))
         cmd = follower.step(scan.stamp_ns, views, obstacles, pose=pose, people=people)
         state["cmd"] = cmd
         return float(cmd.v_mps), float(cmd.w_radps)
