@@ -385,3 +385,57 @@ def test_laser_and_camera_positions_are_fused_by_their_errors():
     f = Follower(target_id=1)
     c = f.step(0, [at(1, 1.0, 0.0, vision_xy=(1.1, 0.0))], NONE, FIXED)
     assert c.range_m == pytest.approx(math.hypot(*fuse_laser_vision((1.0, 0.0), (1.1, 0.0), p)))
+
+
+def test_a_target_without_a_track_is_held_by_its_own_detection_and_not_by_someone_elses():
+    """The tracker has no track on the target for a while (its legs score too low to start one)
+    but the detections still mark it: the follower keeps following it there under its id; a
+    candidate with another person about as near is no proof, and the target is coasted."""
+    f = Follower(target_id=1)
+    for k in range(25):
+        f.step(k * DT_NS, [at(1, walk(k), 0.0, 0.8)], NONE, FIXED, people=np.zeros((0, 3)))
+    for k in range(25, 75):  # 2 s without a track, its detection walking on
+        c = f.step(k * DT_NS, [], NONE, FIXED, people=np.array([[walk(k), 0.02, 0.3]]))
+        assert c.state == "follow" and c.target_id == 1
+        assert c.range_m == pytest.approx(math.hypot(walk(k), 0.02))
+    k = 75
+    two = np.array([[walk(k), 0.02, 0.3], [walk(k) + 0.3, -0.5, 0.3]])
+    c = f.step(k * DT_NS, [], NONE, FIXED, people=two)
+    assert c.state == "coast"
+
+
+def test_an_id_seen_beside_the_target_that_jumps_onto_it_may_be_the_target():
+    """The tracker hands ids about when people hide each other: id 2, on someone 2 m off,
+    jumps onto the target when the target's own track ends. An id that jumped is no longer
+    'someone seen beside the target', so the target is taken back on it."""
+    f = Follower(target_id=1)
+    for k in range(25):
+        f.step(k * DT_NS, [at(1, walk(k), 0.0, 0.8), at(2, 2.0, 2.0)], NONE, FIXED)
+    for k in range(25, 30):  # hidden a moment, 2 still off to the side
+        f.step(k * DT_NS, [at(2, 2.0, 2.0)], NONE, FIXED)
+    c = f.step(30 * DT_NS, [at(2, walk(30), 0.0, 0.8)], NONE, FIXED)
+    assert c.target_id == 2 and c.state == "follow" and f.reacquired == 1
+
+
+def test_after_a_passer_by_the_target_is_the_nearest_of_the_two_even_where_the_prediction_drifted():
+    """The target stops while someone passes right beside it: its prediction walks on at its
+    old speed. When they part, the target's track is much nearer that prediction than the
+    passer-by: it is the target, though further than the verify gate from where it should be."""
+    f = Follower(AT_ONCE)
+    for k in range(25):
+        f.step(k * DT_NS, [at(1, walk(k), 0.0, 0.8)], NONE, FIXED, people=np.zeros((0, 3)))
+    x = walk(25)  # it stops here
+    for k in range(25, 40):  # the passer-by beside it, 0.5 m off, for 0.6 s
+        c = f.step(k * DT_NS, [at(1, x, 0.0), at(3, x + 0.2, 0.5, 0.0, 0.8)], NONE, FIXED)
+        assert c.state == "coast"
+    parted = f.step(40 * DT_NS, [at(1, x, 0.0), at(3, x + 0.2, 1.2, 0.0, 0.8)], NONE, FIXED)
+    assert parted.state == "follow" and parted.target_id == 1
+
+
+def test_no_first_pick_of_a_person_with_someone_right_beside_them():
+    f = Follower(AT_ONCE)
+    beside = np.array([[3.0, 0.4, 0.6]])  # an untracked person candidate 0.4 m from track 1
+    c = f.step(0, [at(1, 3.0, 0.0)], NONE, FIXED, people=beside)
+    assert c.target_id is None
+    c = f.step(DT_NS, [at(1, 3.0, 0.0)], NONE, FIXED, people=np.array([[3.0, 1.5, 0.6]]))
+    assert c.target_id == 1

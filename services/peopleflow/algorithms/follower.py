@@ -13,11 +13,15 @@ detector missed the legs) is coasted on, not given up, until lost_after_s. The t
 velocity for predictions is the slope of its own path over the last second, not the track's
 latest estimate, which swings with the gait. When its track ends, or jumps (the
 tracker moved its id onto someone else), the follower does not take the nearest person:
-it re-acquires only a track it has not seen beside the target, that appears where the
-target is predicted to be (a gate that grows slowly with the time hidden), moving as
-it moved, with the same leg widths / features when these are given, and only when no
-other person is nearly as close to the prediction. Otherwise it holds no one: no
-target is better than a wrong one.
+it re-acquires only a track it has not seen beside the target (an id that jumped since is
+on someone new, perhaps the target), that appears where the target is predicted to be (a
+gate that grows slowly with the time hidden), moving as it moved, with the same leg widths /
+features when these are given, and only when no other person is nearly as close to the
+prediction. Without a track of its own the target is held by its own detection, the one
+person candidate near the prediction with no one else near (the tracker is slow to start a
+track on legs that score low). After someone passed close, its track is the target again if
+it is where the target should be, or clearly the nearest to that of everyone there. Otherwise
+it holds no one: no target is better than a wrong one.
 
 First target: --target ID from the frame it appears in; else the contract's rule (nearest
 within +-30 deg ahead, 0.5-4 m) among the tracks that are people by their motion: not in the
@@ -126,11 +130,17 @@ class FollowerParams:
     # it alone agrees with the prediction (position and velocity) raised in band to 0.37-0.41 but
     # the runs with a switch to 10-16: not done
     contest_m: float = 0.6
+    # held by its own detection while it has no track (_by_detection): within this of the prediction
+    # (growing as the verify gate), for at most detection_hold_s after its track was last seen
+    detection_gate_m: float = 0.35
+    detection_hold_s: float = 4.0
     contest_min_score: float = 0.3  # detections scored below this are clutter, not a rival
     own_m: float = 0.35  # a detection this near the target's track is the target's own
     verify_gate_m: float = 0.35  # after a contest: within this of the prediction ...
     verify_growth_mps: float = 0.3  # ... growing this much per second contested
     verify_dv_mps: float = 0.6  # ... and its velocity within this of the target's before
+    verify_margin_m: float = 0.4  # ... or nearer the prediction than anyone else there by this
+    suspect_s: float = 1.0  # a track that failed it is the target again after this long in the gate
     # they have parted when no one was next to the track for this long (a track that slid onto
     # the other person has no one else beside it either: waiting lets it leave the target's
     # predicted path by more than the verify gate). 0.5 s over 20 seeds of tools/follow_sim.py:
@@ -213,7 +223,7 @@ class _Memory:
     y: float
     vx: float
     vy: float
-    seen_ns: int
+    seen_ns: int  # last seen: on its track, or by a detection of its own (_by_detection)
     leg_width: float | None  # the mean width of its legs when last measured
     others: set[int]  # tracks seen beside the target: other people, never the target
     lost_ns: int | None = None  # when it counted as lost (search started)
@@ -222,6 +232,9 @@ class _Memory:
     clear_ns: int | None = None  # since when no one is next to it (the contest ends after part_s)
     path: list[tuple[int, float, float]] = field(default_factory=list)  # its recent positions (t_ns, world x, y)
     model: TargetModel = field(default_factory=TargetModel)  # its appearance, learned while followed
+    track_ns: int = 0  # last seen on a track (since then, only by detections)
+    # its tracks that failed a verification after a contest -> since when each stays in the gate
+    suspects: dict[int, int | None] = field(default_factory=dict)
 
 
 @dataclass
@@ -334,6 +347,7 @@ class Follower:
         self._blocked = False  # the latest law found an obstacle within the stop distance
         self.start_ns: int | None = None  # the first frame's time
         self.first_seen: dict[int, _Seen] = {}  # before a first pick: where each track was first seen
+        self.last_world: dict[int, tuple[int, float, float]] = {}  # each track's latest (t_ns, world x, y)
 
     # -- the frame ---------------------------------------------------------------
 
@@ -396,8 +410,13 @@ class Follower:
     def _identify(self, t_ns: int, tracks: list[TrackView], pose: Pose,
                   people: np.ndarray | None = None) -> TrackView | None:
         """Update the held target from the frame's tracks; its track in this frame, if any."""
+        hopped = self._hopped(t_ns, tracks, pose)
+        if self.target is not None:
+            # an id seen beside the target that now jumped is on someone new: perhaps the target
+            # (the tracker hands ids about when people hide each other)
+            self.target.others -= hopped
         if self.target is None and not self.done:
-            first = self._first(t_ns, tracks, pose)
+            first = self._first(t_ns, tracks, pose, people)
             if first is not None:
                 self.target = self._remember(first, t_ns, pose, set())
                 self.target.others = {t.id for t in tracks if t.id != first.id}
@@ -414,7 +433,7 @@ class Follower:
                 m.gone_id = True  # the id now belongs to someone else
                 m.others.add(m.id)
                 mine = None
-        elif not m.gone_id and (t_ns - m.seen_ns) / 1e9 >= self.p.lost_after_s:
+        elif not m.gone_id and (t_ns - m.track_ns) / 1e9 >= self.p.lost_after_s:
             # a track missing from a frame is one the tracker did not match there (the detector
             # missed the legs), not one that ended: it comes back with the same id. Only a track
             # unseen until the target counts as lost has ended for the follower.
@@ -427,14 +446,17 @@ class Follower:
             if (t_ns - m.clear_ns) / 1e9 < self.p.part_s:
                 return None  # not parted for long enough yet
             m.contested, m.clear_ns = False, None
-            if not self._verified(m, t_ns, mine, pose):
-                m.gone_id = True  # the id went with the other person
-                m.others.add(m.id)
+            if not self._verified(m, t_ns, mine, tracks, pose, people):
+                # perhaps the id went with the other person: only a re-acquisition brings the
+                # target back. That may be this track again (it was not seen beside the target),
+                # but only once it is clearly the nearest of those who met
+                m.gone_id = True
+                m.suspects[m.id] = None
                 mine = None
         if mine is None:
-            mine = self._reacquire(m, t_ns, tracks, pose)
+            mine = self._reacquire(m, t_ns, tracks, pose, people)
             if mine is None:
-                return None
+                return self._by_detection(m, t_ns, tracks, pose, people)
             self.reacquired += 1
         # the people seen beside the target are others, never the target; ids that ended never
         # come back, so those alive now are all that needs remembering
@@ -442,7 +464,25 @@ class Follower:
         self.target = self._remember(mine, t_ns, pose, others)
         return mine
 
-    def _first(self, t_ns: int, tracks: list[TrackView], pose: Pose) -> TrackView | None:
+    def _hopped(self, t_ns: int, tracks: list[TrackView], pose: Pose) -> set[int]:
+        """The tracks that moved further since their last frame than a person can: the tracker
+        moved their ids onto something else."""
+        p = self.p
+        out = set()
+        now = {}
+        for t in tracks:
+            wx, wy = _to_world(pose, t.x, t.y)
+            last = self.last_world.get(t.id)
+            if last is not None and math.hypot(wx - last[1], wy - last[2]) > (
+                    p.pick_jump_m + p.max_person_speed_mps * (t_ns - last[0]) / 1e9):
+                out.add(t.id)
+            now[t.id] = (t_ns, wx, wy)
+        # a track missing from a few frames keeps its last position
+        self.last_world = {i: v for i, v in self.last_world.items()
+                           if (t_ns - v[0]) / 1e9 <= p.lost_after_s and i not in now} | now
+        return out
+
+    def _first(self, t_ns: int, tracks: list[TrackView], pose: Pose, people: np.ndarray | None) -> TrackView | None:
         if self.requested is not None:
             return next((t for t in tracks if t.id == self.requested), None)
         p = self.p
@@ -467,7 +507,10 @@ class Follower:
         assert self.start_ns is not None
         if (t_ns - self.start_ns) / 1e9 < p.pick_after_s:
             return None
-        return choose_first(persons, p)
+        best = choose_first(persons, p)
+        if best is not None and self._contested(best, tracks, people):
+            return None  # someone right beside it: its track may slide onto them; pick once it is clear
+        return best
 
     def _remember(self, t: TrackView, t_ns: int, pose: Pose, others: set[int]) -> _Memory:
         wx, wy = _to_world(pose, t.x, t.y)
@@ -482,13 +525,48 @@ class Follower:
         vx, vy = _walking_velocity(path, (vx, vy), self.p)
         model = old.model if old is not None else TargetModel()
         model.learn(appearance(t))
-        return _Memory(t.id, wx, wy, vx, vy, t_ns, width, others, path=path, model=model)
+        suspects = {i: v for i, v in old.suspects.items() if i != t.id} if old is not None else {}
+        return _Memory(t.id, wx, wy, vx, vy, t_ns, width, others, path=path, model=model, track_ns=t_ns,
+                       suspects=suspects)
+
+    def _by_detection(self, m: _Memory, t_ns: int, tracks: list[TrackView], pose: Pose,
+                      people: np.ndarray | None) -> TrackView | None:
+        """The target without a track of its own in this frame, held by its detection: the one
+        person candidate near its prediction, with no one else (track or candidate) near. The
+        tracker is slow to start a track on a person whose legs score low (half hidden behind
+        a passer-by, or standing among others) while the detections still mark them; up to
+        detection_hold_s after its track was last seen (a chain of detections alone can slide
+        onto clutter that stands where the target went)."""
+        p = self.p
+        if people is None or not len(people) or (t_ns - m.track_ns) / 1e9 > p.detection_hold_s:
+            return None
+        c = np.asarray(people, dtype=np.float64)
+        c = c.reshape(-1, c.shape[-1] if c.ndim == 2 else 3)
+        hidden = max(0.0, (t_ns - m.seen_ns) / 1e9)
+        gate = min(p.reacquire_max_gate_m, p.detection_gate_m + p.verify_growth_mps * hidden)
+        px, py = _to_sensor(pose, *self._predicted(m, t_ns))
+        d = np.hypot(c[:, 0] - px, c[:, 1] - py)
+        j = int(np.argmin(d))
+        if d[j] > gate:
+            return None
+        if np.any((d < d[j] + p.ambiguity_m) & (np.arange(len(d)) != j)):
+            return None  # another candidate nearly as near: who is who is uncertain
+        x, y = float(c[j, 0]), float(c[j, 1])
+        if any(math.hypot(t.x - x, t.y - y) < p.ambiguity_m for t in tracks):
+            return None  # someone with a track stands there (the target's old id may be on them)
+        vx, vy = _rotate(-pose[2], m.vx, m.vy)
+        seen = TrackView(m.id, x, y, vx, vy)
+        kept = self._remember(seen, t_ns, pose, m.others)
+        kept.gone_id, kept.track_ns, kept.model, kept.suspects = m.gone_id, m.track_ns, m.model, m.suspects
+        self.target = kept
+        return seen
 
     def _predicted(self, m: _Memory, t_ns: int) -> tuple[float, float]:
         dt = min(self.p.predict_for_s, max(0.0, (t_ns - m.seen_ns) / 1e9))
         return m.x + m.vx * dt, m.y + m.vy * dt
 
-    def _reacquire(self, m: _Memory, t_ns: int, tracks: list[TrackView], pose: Pose) -> TrackView | None:
+    def _reacquire(self, m: _Memory, t_ns: int, tracks: list[TrackView], pose: Pose,
+                   people: np.ndarray | None = None) -> TrackView | None:
         """A new track where the target should be, like it, and no one else nearly as close."""
         p = self.p
         hidden = max(0.0, (t_ns - m.seen_ns) / 1e9)
@@ -499,6 +577,10 @@ class Follower:
             wx, wy = _to_world(pose, t.x, t.y)
             dist[t.id] = math.hypot(wx - px, wy - py)
         cands = [t for t in tracks if t.id not in m.others and dist[t.id] <= gate and self._alike(m, t, pose)]
+        for t in tracks:  # a suspect stays out of the gate: its clock starts again
+            if t.id in m.suspects and t not in cands:
+                m.suspects[t.id] = None
+        cands = [t for t in cands if t.id not in m.suspects or self._cleared(m, t_ns, t, tracks, pose, people)]
         if not cands:
             return None
         best = min(cands, key=lambda t: dist[t.id])
@@ -535,9 +617,15 @@ class Follower:
         d = np.hypot(c[:, 0] - mine.x, c[:, 1] - mine.y)
         return bool(np.any((d > p.own_m) & (d < p.contest_m) & (c[:, 2] >= p.contest_min_score)))
 
-    def _verified(self, m: _Memory, t_ns: int, mine: TrackView, pose: Pose) -> bool:
-        """After a contest: the track is where the target should be by now, moving as it moved."""
+    def _verified(self, m: _Memory, t_ns: int, mine: TrackView, tracks: list[TrackView], pose: Pose,
+                  people: np.ndarray | None) -> bool:
+        """After a contest: the track is where the target should be by now, moving as it moved;
+        or it is clearly the nearest to where the target should be, of everyone there (the
+        prediction drifts when the target stops or turns while the other passes: the other is
+        then further off still)."""
         p = self.p
+        if self._nearest_by(m, t_ns, mine, tracks, pose, people, p.verify_margin_m):
+            return not self._unlike(m, mine)
         hidden = max(0.0, (t_ns - m.seen_ns) / 1e9)
         gate = min(p.reacquire_max_gate_m, p.verify_gate_m + p.verify_growth_mps * hidden)
         wx, wy = _to_world(pose, mine.x, mine.y)
@@ -547,7 +635,43 @@ class Follower:
             return False
         if self._recognised(m, mine):
             return True  # it looks like the target: whatever its motion says
-        return math.hypot(wx - px, wy - py) <= gate and math.hypot(vx - m.vx, vy - m.vy) <= p.verify_dv_mps
+        return math.hypot(wx - px, wy - py) <= gate and self._moves_as(m, mine, pose)
+
+    def _nearest_by(self, m: _Memory, t_ns: int, mine: TrackView, tracks: list[TrackView], pose: Pose,
+                    people: np.ndarray | None, margin: float) -> bool:
+        """`mine` is nearer the target's prediction than every other track and person candidate
+        (not its own detection; at least one) by `margin`, and within reacquire_max_gate_m of it."""
+        px, py = _to_sensor(pose, *self._predicted(m, t_ns))
+        d_mine = math.hypot(mine.x - px, mine.y - py)
+        if d_mine > self.p.reacquire_max_gate_m:
+            return False
+        rivals = [math.hypot(t.x - px, t.y - py) for t in tracks if t.id != mine.id]
+        if people is not None and len(people):
+            c = np.asarray(people, dtype=np.float64)
+            c = c.reshape(-1, c.shape[-1] if c.ndim == 2 else 3)
+            own = np.hypot(c[:, 0] - mine.x, c[:, 1] - mine.y) <= self.p.own_m
+            rivals += np.hypot(c[~own, 0] - px, c[~own, 1] - py).tolist()
+        # with no one else in view this says nothing (the target may be hidden, its id on whoever
+        # it met): the absolute gate decides
+        return bool(rivals) and all(d_mine + margin < d for d in rivals)
+
+    def _cleared(self, m: _Memory, t_ns: int, t: TrackView, tracks: list[TrackView], pose: Pose,
+                 people: np.ndarray | None) -> bool:
+        """A suspect (its verification failed) is the target again when it is clearly the nearest
+        of those who met, or moves as the target did, or has stayed where the target should be
+        (within the re-acquisition gate) for suspect_s: one that slid onto someone else leaves
+        the target's predicted path soon."""
+        p = self.p
+        if self._moves_as(m, t, pose) or self._nearest_by(m, t_ns, t, tracks, pose, people, p.verify_margin_m):
+            return True
+        since = m.suspects.get(t.id)
+        if since is None:
+            m.suspects[t.id] = since = t_ns
+        return (t_ns - since) / 1e9 >= p.suspect_s
+
+    def _moves_as(self, m: _Memory, t: TrackView, pose: Pose) -> bool:
+        vx, vy = _rotate(pose[2], t.vx, t.vy)
+        return math.hypot(vx - m.vx, vy - m.vy) <= self.p.verify_dv_mps
 
     def _alike(self, m: _Memory, t: TrackView, pose: Pose) -> bool:
         p = self.p

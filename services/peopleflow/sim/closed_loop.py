@@ -212,12 +212,10 @@ def run_follow(rs: RobotScenario, duration_s: float, seed: int = 0, follower: Fo
         cmd = state["cmd"]
         on_target = False
         if cmd is not None and cmd.target_id is not None:
-            # only a followed track steers the robot: while coasting or searching, the follower
-            # holds the id of the target it lost and steers at a prediction, whoever that id's
-            # track (if it is in the frame at all) is on now
-            mine = [t for t in state["tracks"] if t["id"] == cmd.target_id] if cmd.state == "follow" else []
-            if mine:
-                hx, hy = mine[0]["x"], mine[0]["y"]
+            # only a target the follower sees steers the robot (its track, or its detection
+            # while it has none): while coasting or searching it steers at a prediction
+            if cmd.state == "follow":
+                hx, hy = cmd.range_m * math.cos(cmd.bearing_rad), cmd.range_m * math.sin(cmd.bearing_rad)
                 dist = np.hypot(tr["x"] - hx, tr["y"] - hy)
                 on_target = math.hypot(tx - hx, ty - hy) <= MATCH_M
                 others = dist[~is_t]
