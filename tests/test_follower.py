@@ -233,24 +233,28 @@ def walk(k: int, x0: float = 2.5, v: float = 0.8) -> float:
 
 
 def test_a_track_that_slides_onto_someone_next_to_the_target_is_refused():
-    """The tracker's id slides from the target onto a person standing beside it (their legs mix):
-    while someone is that near, the follower coasts on its prediction; when they part, the
-    track is not where the target went, so its id is no longer the target (with part_s: a track
-    that slid quickly is near the prediction still when it has no one beside it any more)."""
+    """The tracker's id slides from the target onto a person standing beside it (their legs mix)
+    while the target walks on, seen by the detector only (no track yet): while someone is that
+    near, the follower coasts on its prediction; when they part, someone (the target's own
+    detection) is nearer where the target should be than the track, so the track's id is no
+    longer the target, and the robot is never steered at the standing person."""
     f = Follower(FollowerParams(pick_after_s=0.0, pick_track_s=0.0, pick_moved_m=0.0, part_s=0.5))
-    people = np.array([[3.6, 0.45, 0.6]])  # a person candidate standing 0.45 m from the target's path
+    standing = (3.6, 0.45)  # a person standing 0.45 m from the target's path
+
+    def people(k: int) -> np.ndarray:
+        return np.array([[*standing, 0.6], [walk(k), 0.0, 0.6]])
+
     cmds = [f.step(k * DT_NS, [at(1, walk(k), 0.0, 0.8)], NONE, FIXED, people=np.zeros((0, 3))) for k in range(25)]
     assert all(c.target_id == 1 and c.state == "follow" for c in cmds[1:])
-    # the track comes next to the standing person, then stays on them while the target walks on
     x = walk(25)
     for k in range(25, 75):
         tx = min(x + 0.8 * (k - 25) * DT_NS / 1e9, 3.6)
         ty = 0.45 * (tx - x) / (3.6 - x)
-        c = f.step(k * DT_NS, [at(1, tx, ty, 0.8 if tx < 3.6 else 0.0, 0.0)], NONE, FIXED, people=people)
-        assert c.state != "follow", "not followed while someone else is next to it"
-    # the target (no track now) is gone; the track stands where the other person stood
-    c = f.step(75 * DT_NS, [at(1, 3.6, 0.45)], NONE, FIXED, people=np.zeros((0, 3)))
-    assert c.state != "follow" and f.target is not None and f.target.gone_id
+        c = f.step(k * DT_NS, [at(1, tx, ty, 0.8 if tx < 3.6 else 0.0, 0.0)], NONE, FIXED, people=people(k))
+        assert c.state != "follow" or math.hypot(c.range_m * math.cos(c.bearing_rad) - tx,
+                                                 c.range_m * math.sin(c.bearing_rad) - ty) > 0.3, \
+            "never steered at the track while someone else is next to it, nor once it slid"
+    assert f.target is not None and f.target.gone_id
 
 
 def test_a_person_passing_the_target_leaves_it_followed_after_they_part():

@@ -24,9 +24,9 @@ it is where the target should be, or clearly the nearest to that of everyone the
 it holds no one: no target is better than a wrong one.
 
 First target: --target ID from the frame it appears in; else the contract's rule (nearest
-within +-30 deg ahead, 0.5-4 m) among the tracks that are people by their motion: not in the
-run's first second, and only a track that walked steadily away from where it was first seen
-or has been there for 3 s (clutter that the tracker takes for legs hops about in place).
+within +-30 deg ahead, 0.5-4 m) among the tracks that are people by their motion: a track
+that walked steadily away from where it was first seen or has been there for 3 s (clutter
+that the tracker takes for legs hops about in place), and with no one right beside it.
 
 Obstacles: every scan point in the robot's corridor ahead, except the target's own and those
 on the robot itself (nearer than the footprint's front: its frame legs); the speed law adds
@@ -82,10 +82,14 @@ class FollowerParams:
     # run, and only of a track seen for pick_track_s that has moved pick_moved_m from where
     # it was first seen, in a steady direction (net displacement >= pick_steady times the
     # path), or that has been seen pick_standing_s (a person standing in front of the robot
-    # is picked too, later). --target ID: at once.
-    pick_after_s: float = 1.0
-    pick_track_s: float = 0.5
-    pick_moved_m: float = 0.3
+    # is picked too, later). --target ID: at once. Every labelled scan before the pick is one
+    # off the person (the held-out bar is 99 %): over 10 recordings of tools/
+    # eval_follow_recording.py with no crowd, 1.0 s, 0.5 s and 0.3 m gave 0.977 of the scans
+    # on the person, these 0.988 (the people bags of tools/eval_follow_bags.py: 0.462 against
+    # 0.448, no more switches)
+    pick_after_s: float = 0.0
+    pick_track_s: float = 0.2
+    pick_moved_m: float = 0.15
     pick_steady: float = 0.5
     pick_standing_s: float = 3.0
     pick_max_speed_mps: float = 2.0  # a track moving faster than this between two frames ...
@@ -98,7 +102,6 @@ class FollowerParams:
     target_clearance_m: float = 0.4  # scan points this near the target are the target, not obstacles
     max_dt_s: float = 0.5  # a longer gap between frames counts as this long (limits)
     # identity
-    jump_m: float = 0.8  # the target track moved this much further than predicted: not the same person
     predict_for_s: float = 2.0  # a hidden target is extrapolated at its speed this long at most
     velocity_window_s: float = 1.0  # ... its velocity: the slope of its path over this long ...
     velocity_min_span_s: float = 0.3  # ... once the path spans this (before: the track's own)
@@ -208,6 +211,14 @@ def _rotate(yaw: float, vx: float, vy: float) -> tuple[float, float]:
 def _shrink(e: float, tol: float) -> float:
     """Zero inside +-tol, linear outside: a deadband that is continuous (no jump at its edge)."""
     return e - max(-tol, min(tol, e))
+
+
+def _to_segment(x: float, y: float, ax: float, ay: float, bx: float, by: float) -> float:
+    """Distance from (x, y) to the segment from (ax, ay) to (bx, by)."""
+    dx, dy = bx - ax, by - ay
+    n = dx * dx + dy * dy
+    u = 0.0 if n == 0.0 else max(0.0, min(1.0, ((x - ax) * dx + (y - ay) * dy) / n))
+    return math.hypot(x - ax - u * dx, y - ay - u * dy)
 
 
 def _mean(values: tuple[float, ...]) -> float | None:
@@ -426,13 +437,13 @@ class Follower:
         if m is None:
             return None
         mine = None if m.gone_id else next((t for t in tracks if t.id == m.id), None)
-        if mine is not None:
-            wx, wy = _to_world(pose, mine.x, mine.y)
-            px, py = self._predicted(m, t_ns)
-            if math.hypot(wx - px, wy - py) > self.p.jump_m:
-                m.gone_id = True  # the id now belongs to someone else
-                m.others.add(m.id)
-                mine = None
+        if mine is not None and mine.id in hopped:
+            # the id moved further than a person can since its last frame: it belongs to someone
+            # else now. (Not "further than predicted": a target that stops while unseen for a
+            # moment is far from a prediction that walked on, and still the target.)
+            m.gone_id = True
+            m.others.add(m.id)
+            mine = None
         elif not m.gone_id and (t_ns - m.track_ns) / 1e9 >= self.p.lost_after_s:
             # a track missing from a frame is one the tracker did not match there (the detector
             # missed the legs), not one that ended: it comes back with the same id. Only a track
@@ -544,8 +555,10 @@ class Follower:
         c = c.reshape(-1, c.shape[-1] if c.ndim == 2 else 3)
         hidden = max(0.0, (t_ns - m.seen_ns) / 1e9)
         gate = min(p.reacquire_max_gate_m, p.detection_gate_m + p.verify_growth_mps * hidden)
-        px, py = _to_sensor(pose, *self._predicted(m, t_ns))
-        d = np.hypot(c[:, 0] - px, c[:, 1] - py)
+        c = c[c[:, 2] >= p.contest_min_score]  # clutter is no one's detection
+        if not len(c):
+            return None
+        d = np.array([self._off(m, t_ns, *_to_world(pose, float(x), float(y))) for x, y in c[:, :2]])
         j = int(np.argmin(d))
         if d[j] > gate:
             return None
@@ -571,11 +584,7 @@ class Follower:
         p = self.p
         hidden = max(0.0, (t_ns - m.seen_ns) / 1e9)
         gate = min(p.reacquire_max_gate_m, p.reacquire_gate_m + p.reacquire_growth_mps * hidden)
-        px, py = self._predicted(m, t_ns)
-        dist = {}
-        for t in tracks:
-            wx, wy = _to_world(pose, t.x, t.y)
-            dist[t.id] = math.hypot(wx - px, wy - py)
+        dist = {t.id: self._off(m, t_ns, *_to_world(pose, t.x, t.y)) for t in tracks}
         cands = [t for t in tracks if t.id not in m.others and dist[t.id] <= gate and self._alike(m, t, pose)]
         for t in tracks:  # a suspect stays out of the gate: its clock starts again
             if t.id in m.suspects and t not in cands:
@@ -585,6 +594,12 @@ class Follower:
             return None
         best = min(cands, key=lambda t: dist[t.id])
         rivals = [t for t in tracks if t.id != best.id and dist[t.id] < dist[best.id] + p.ambiguity_m]
+        # untracked people count too (the target itself perhaps, its legs not yet a track);
+        # the camera measures tracks only, so beside one of them no appearance can decide
+        _, near = self._offs(m, t_ns, best, [], pose, people)
+        if any(d < dist[best.id] + p.ambiguity_m for d in near):
+            self.switches_refused += 1
+            return None
         # beside someone nearly as near, only appearance tells: the target looks like itself
         # and everyone there is measured and looks unlike it
         if rivals and not (self._recognised(m, best) and all(self._unlike(m, t) for t in rivals)):
@@ -619,64 +634,83 @@ class Follower:
 
     def _verified(self, m: _Memory, t_ns: int, mine: TrackView, tracks: list[TrackView], pose: Pose,
                   people: np.ndarray | None) -> bool:
-        """After a contest: the track is where the target should be by now, moving as it moved;
-        or it is clearly the nearest to where the target should be, of everyone there (the
-        prediction drifts when the target stops or turns while the other passes: the other is
-        then further off still)."""
+        """After a contest: the track is where the target should be by now (_off: walked on or
+        stopped), moving as it moved, and no one else (track or person candidate) is nearer
+        that; or it is clearly the nearest of everyone there (the prediction drifts when the
+        target turns while the other passes: the other is then further off still)."""
         p = self.p
-        if self._nearest_by(m, t_ns, mine, tracks, pose, people, p.verify_margin_m):
-            return not self._unlike(m, mine)
-        hidden = max(0.0, (t_ns - m.seen_ns) / 1e9)
-        gate = min(p.reacquire_max_gate_m, p.verify_gate_m + p.verify_growth_mps * hidden)
-        wx, wy = _to_world(pose, mine.x, mine.y)
-        px, py = self._predicted(m, t_ns)
-        vx, vy = _rotate(pose[2], mine.vx, mine.vy)
         if self._unlike(m, mine):
             return False
         if self._recognised(m, mine):
             return True  # it looks like the target: whatever its motion says
-        return math.hypot(wx - px, wy - py) <= gate and self._moves_as(m, mine, pose)
-
-    def _nearest_by(self, m: _Memory, t_ns: int, mine: TrackView, tracks: list[TrackView], pose: Pose,
-                    people: np.ndarray | None, margin: float) -> bool:
-        """`mine` is nearer the target's prediction than every other track and person candidate
-        (not its own detection; at least one) by `margin`, and within reacquire_max_gate_m of it."""
-        px, py = _to_sensor(pose, *self._predicted(m, t_ns))
-        d_mine = math.hypot(mine.x - px, mine.y - py)
-        if d_mine > self.p.reacquire_max_gate_m:
+        d_mine, rivals = self._offs(m, t_ns, mine, tracks, pose, people)
+        if rivals and min(rivals) <= d_mine:
             return False
-        rivals = [math.hypot(t.x - px, t.y - py) for t in tracks if t.id != mine.id]
+        if self._nearest_by(m, t_ns, mine, tracks, pose, people, p.verify_margin_m):
+            return True
+        hidden = max(0.0, (t_ns - m.seen_ns) / 1e9)
+        gate = min(p.reacquire_max_gate_m, p.verify_gate_m + p.verify_growth_mps * hidden)
+        return d_mine <= gate and self._moves_as(m, mine, pose)
+
+    def _offs(self, m: _Memory, t_ns: int, mine: TrackView, tracks: list[TrackView], pose: Pose,
+              people: np.ndarray | None) -> tuple[float, list[float]]:
+        """How far `mine` and every other track and person candidate (not its own detection)
+        are from where the target should be (_off)."""
+        def off(x: float, y: float) -> float:
+            return self._off(m, t_ns, *_to_world(pose, x, y))
+
+        rivals = [off(t.x, t.y) for t in tracks if t.id != mine.id]
         if people is not None and len(people):
             c = np.asarray(people, dtype=np.float64)
             c = c.reshape(-1, c.shape[-1] if c.ndim == 2 else 3)
             own = np.hypot(c[:, 0] - mine.x, c[:, 1] - mine.y) <= self.p.own_m
-            rivals += np.hypot(c[~own, 0] - px, c[~own, 1] - py).tolist()
-        # with no one else in view this says nothing (the target may be hidden, its id on whoever
-        # it met): the absolute gate decides
-        return bool(rivals) and all(d_mine + margin < d for d in rivals)
+            rivals += [off(float(x), float(y)) for x, y in c[~own, :2]]
+        return off(mine.x, mine.y), rivals
+
+    def _nearest_by(self, m: _Memory, t_ns: int, mine: TrackView, tracks: list[TrackView], pose: Pose,
+                    people: np.ndarray | None, margin: float) -> bool:
+        """Of those who met, `mine` is clearly the one where the target should be: within
+        reacquire_max_gate_m of that, moving about as it did, and nearer it by `margin` than every
+        other track and person candidate there (at least one, within the gate plus the margin:
+        with no one else about this says nothing, nor does someone far off)."""
+        p = self.p
+        d_mine, rivals = self._offs(m, t_ns, mine, tracks, pose, people)
+        if d_mine > p.reacquire_max_gate_m or self._dv(m, mine, pose) > p.reacquire_dv_mps:
+            return False
+        met = [d for d in rivals if d <= p.reacquire_max_gate_m + margin]
+        return bool(met) and all(d_mine + margin < d for d in met)
 
     def _cleared(self, m: _Memory, t_ns: int, t: TrackView, tracks: list[TrackView], pose: Pose,
                  people: np.ndarray | None) -> bool:
         """A suspect (its verification failed) is the target again when it is clearly the nearest
-        of those who met, or moves as the target did, or has stayed where the target should be
-        (within the re-acquisition gate) for suspect_s: one that slid onto someone else leaves
-        the target's predicted path soon."""
+        of those who met, or has stayed where the target should be (within the re-acquisition
+        gate) for suspect_s: one that slid onto someone else leaves the target's path soon."""
         p = self.p
-        if self._moves_as(m, t, pose) or self._nearest_by(m, t_ns, t, tracks, pose, people, p.verify_margin_m):
+        if self._nearest_by(m, t_ns, t, tracks, pose, people, p.verify_margin_m):
             return True
         since = m.suspects.get(t.id)
         if since is None:
             m.suspects[t.id] = since = t_ns
         return (t_ns - since) / 1e9 >= p.suspect_s
 
-    def _moves_as(self, m: _Memory, t: TrackView, pose: Pose) -> bool:
+    def _off(self, m: _Memory, t_ns: int, wx: float, wy: float) -> float:
+        """How far a world point is from where the target should be: from the segment between
+        where it was last seen and where its velocity takes it by now. A person either walks
+        on or stops (to talk, at a door, while someone passes), and a prediction that only
+        walks on runs away from one who stopped."""
+        return _to_segment(wx, wy, m.x, m.y, *self._predicted(m, t_ns))
+
+    def _dv(self, m: _Memory, t: TrackView, pose: Pose) -> float:
+        """How far a track's velocity is from the target's, walking on or stopped (_off)."""
         vx, vy = _rotate(pose[2], t.vx, t.vy)
-        return math.hypot(vx - m.vx, vy - m.vy) <= self.p.verify_dv_mps
+        return _to_segment(vx, vy, 0.0, 0.0, m.vx, m.vy)
+
+    def _moves_as(self, m: _Memory, t: TrackView, pose: Pose) -> bool:
+        return self._dv(m, t, pose) <= self.p.verify_dv_mps
 
     def _alike(self, m: _Memory, t: TrackView, pose: Pose) -> bool:
         p = self.p
-        vx, vy = _rotate(pose[2], t.vx, t.vy)
-        if math.hypot(vx - m.vx, vy - m.vy) > p.reacquire_dv_mps:
+        if self._dv(m, t, pose) > p.reacquire_dv_mps:
             return False
         width = _mean(t.leg_widths)
         if width is not None and m.leg_width is not None and abs(width - m.leg_width) > p.leg_width_tol_m:
