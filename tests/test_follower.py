@@ -443,3 +443,30 @@ def test_no_first_pick_of_a_person_with_someone_right_beside_them():
     assert c.target_id is None
     c = f.step(DT_NS, [at(1, 3.0, 0.0)], NONE, FIXED, people=np.array([[3.0, 1.5, 0.6]]))
     assert c.target_id == 1
+
+
+def meet(f: Follower, swap: bool) -> list:
+    """Target 1 walks east at 0.8 m/s past person 2, who stands 0.3 m off its path (they contest).
+    While they are close the tracker keeps the ids to their people, or slides each onto the
+    other; when they part, the tracks go on as the people do: the walker walks on, the other
+    stands."""
+    stand = (4.0, 0.3)
+
+    def tracks(k: int, slide: float) -> list[TrackView]:
+        wx, sx, sy = walk(k), *stand
+        one = at(1, wx + slide * (sx - wx), slide * sy, 0.8 * (1 - slide))
+        two = at(2, sx + slide * (wx - sx), sy - slide * sy, 0.8 * slide)
+        return [one, two]
+
+    return [f.step(k * DT_NS, tracks(k, 0.0 if not swap or k < 40 else min(1.0, (k - 40) / 20)), NONE, FIXED)
+            for k in range(100)]
+
+
+def test_after_meeting_someone_with_a_track_who_moves_on_as_who_moved_tells_them_apart():
+    for swap, target_id in ((False, 1), (True, 2)):
+        f = Follower(target_id=1)
+        cmds = meet(f, swap)
+        assert any(c.state == "coast" for c in cmds[40:60]), "they contest as the target passes"
+        last = cmds[-1]
+        assert last.state == "follow" and last.target_id == target_id, swap
+        assert last.range_m == pytest.approx(walk(99), abs=0.05), "on the walker, never the one who stood"

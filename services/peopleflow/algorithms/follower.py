@@ -144,6 +144,11 @@ class FollowerParams:
     verify_dv_mps: float = 0.6  # ... and its velocity within this of the target's before
     verify_margin_m: float = 0.4  # ... or nearer the prediction than anyone else there by this
     suspect_s: float = 1.0  # a track that failed it is the target again after this long in the gate
+    # ... unless the rival had a track too, and both are there when they part: who moves on as
+    # who moved decides, when they moved at least apart_dv_mps apart and one pairing of the
+    # tracks with the two fits better than the other by apart_margin_mps
+    apart_dv_mps: float = 0.5
+    apart_margin_mps: float = 0.4
     # they have parted when no one was next to the track for this long (a track that slid onto
     # the other person has no one else beside it either: waiting lets it leave the target's
     # predicted path by more than the verify gate). 0.5 s over 20 seeds of tools/follow_sim.py:
@@ -246,6 +251,7 @@ class _Memory:
     track_ns: int = 0  # last seen on a track (since then, only by detections)
     # its tracks that failed a verification after a contest -> since when each stays in the gate
     suspects: dict[int, int | None] = field(default_factory=dict)
+    rivals: dict[int, tuple[float, float]] = field(default_factory=dict)  # contest: rival id -> its velocity then
 
 
 @dataclass
@@ -358,7 +364,8 @@ class Follower:
         self._blocked = False  # the latest law found an obstacle within the stop distance
         self.start_ns: int | None = None  # the first frame's time
         self.first_seen: dict[int, _Seen] = {}  # before a first pick: where each track was first seen
-        self.last_world: dict[int, tuple[int, float, float]] = {}  # each track's latest (t_ns, world x, y)
+        # each track's recent path (t_ns, world x, y), velocity_window_s long
+        self.paths: dict[int, list[tuple[int, float, float]]] = {}
 
     # -- the frame ---------------------------------------------------------------
 
@@ -451,13 +458,23 @@ class Follower:
             m.gone_id = True
         if mine is not None and self._contested(mine, tracks, people):
             m.contested, m.clear_ns = True, None
+            for t in tracks:  # the rivals with tracks, and how they moved when they met the target
+                if t.id != mine.id and t.id not in m.rivals and math.hypot(t.x - mine.x, t.y - mine.y) < self.p.contest_m:
+                    m.rivals[t.id] = self._velocity(t, pose)
             return None  # who is who is uncertain: coast on the prediction until they part
         if mine is not None and m.contested:
             m.clear_ns = t_ns if m.clear_ns is None else m.clear_ns
             if (t_ns - m.clear_ns) / 1e9 < self.p.part_s:
                 return None  # not parted for long enough yet
             m.contested, m.clear_ns = False, None
-            if not self._verified(m, t_ns, mine, tracks, pose, people):
+            kept = self._kept_apart(m, mine, tracks, pose)
+            m.rivals = {}
+            if kept is not None:
+                if kept is not mine:
+                    m.suspects[m.id] = None
+                    self.reacquired += 1
+                mine = kept
+            elif not self._verified(m, t_ns, mine, tracks, pose, people):
                 # perhaps the id went with the other person: only a re-acquisition brings the
                 # target back. That may be this track again (it was not seen beside the target),
                 # but only once it is clearly the nearest of those who met
@@ -477,21 +494,53 @@ class Follower:
 
     def _hopped(self, t_ns: int, tracks: list[TrackView], pose: Pose) -> set[int]:
         """The tracks that moved further since their last frame than a person can: the tracker
-        moved their ids onto something else."""
+        moved their ids onto something else (their paths start again)."""
         p = self.p
         out = set()
         now = {}
         for t in tracks:
             wx, wy = _to_world(pose, t.x, t.y)
-            last = self.last_world.get(t.id)
-            if last is not None and math.hypot(wx - last[1], wy - last[2]) > (
-                    p.pick_jump_m + p.max_person_speed_mps * (t_ns - last[0]) / 1e9):
+            path = self.paths.get(t.id, [])
+            if path and math.hypot(wx - path[-1][1], wy - path[-1][2]) > (
+                    p.pick_jump_m + p.max_person_speed_mps * (t_ns - path[-1][0]) / 1e9):
                 out.add(t.id)
-            now[t.id] = (t_ns, wx, wy)
-        # a track missing from a few frames keeps its last position
-        self.last_world = {i: v for i, v in self.last_world.items()
-                           if (t_ns - v[0]) / 1e9 <= p.lost_after_s and i not in now} | now
+                path = []
+            now[t.id] = [q for q in path if (t_ns - q[0]) / 1e9 <= p.velocity_window_s] + [(t_ns, wx, wy)]
+        # a track missing from a few frames keeps its path
+        self.paths = {i: v for i, v in self.paths.items()
+                      if (t_ns - v[-1][0]) / 1e9 <= p.lost_after_s and i not in now} | now
         return out
+
+    def _velocity(self, t: TrackView, pose: Pose) -> tuple[float, float]:
+        """A track's world velocity from its own recent path (the track's estimate swings with
+        the gait)."""
+        return _walking_velocity(self.paths.get(t.id, []), _rotate(pose[2], t.vx, t.vy), self.p)
+
+    def _kept_apart(self, m: _Memory, mine: TrackView, tracks: list[TrackView], pose: Pose) -> TrackView | None:
+        """After a contest with someone who had a track of their own, and both tracks still
+        there: which one is the target now, by who moves on as who moved before they met (the
+        target's velocity and each rival's, taken when the contest began). The target's own
+        track when the ids kept to their people; the rival's track when the tracker swapped
+        them; None when motion does not tell (they moved alike, or both tracks fit both)."""
+        p = self.p
+        mv = self._velocity(mine, pose)
+        best = None
+        for t in tracks:
+            pre = m.rivals.get(t.id)
+            if t.id == mine.id or pre is None:
+                continue
+            if math.hypot(pre[0] - m.vx, pre[1] - m.vy) < p.apart_dv_mps:
+                return None  # they walked alike: motion cannot tell them apart
+            rv = self._velocity(t, pose)
+            keep = math.hypot(mv[0] - m.vx, mv[1] - m.vy) + math.hypot(rv[0] - pre[0], rv[1] - pre[1])
+            swap = math.hypot(mv[0] - pre[0], mv[1] - pre[1]) + math.hypot(rv[0] - m.vx, rv[1] - m.vy)
+            if keep + p.apart_margin_mps < swap:
+                best = best or mine
+            elif swap + p.apart_margin_mps < keep and best is None:
+                best = t
+            else:
+                return None
+        return best
 
     def _first(self, t_ns: int, tracks: list[TrackView], pose: Pose, people: np.ndarray | None) -> TrackView | None:
         if self.requested is not None:
@@ -570,7 +619,8 @@ class Follower:
         vx, vy = _rotate(-pose[2], m.vx, m.vy)
         seen = TrackView(m.id, x, y, vx, vy)
         kept = self._remember(seen, t_ns, pose, m.others)
-        kept.gone_id, kept.track_ns, kept.model, kept.suspects = m.gone_id, m.track_ns, m.model, m.suspects
+        kept.gone_id, kept.track_ns, kept.model, kept.suspects, kept.rivals = (m.gone_id, m.track_ns, m.model,
+                                                                              m.suspects, m.rivals)
         self.target = kept
         return seen
 
