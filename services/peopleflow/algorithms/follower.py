@@ -106,6 +106,10 @@ class FollowerParams:
     velocity_window_s: float = 1.0  # ... its velocity: the slope of its path over this long ...
     velocity_min_span_s: float = 0.3  # ... once the path spans this (before: the track's own)
     max_person_speed_mps: float = 2.0  # ... and never faster than this
+    # a target slower than this stands: unseen, it may have set off at start_mps, up to start_max_m
+    standing_mps: float = 0.3
+    start_mps: float = 0.6
+    start_max_m: float = 1.0
     reacquire_gate_m: float = 0.5  # a new track this near the prediction may be the target ...
     reacquire_growth_mps: float = 0.5  # ... the gate growing this much per second hidden ...
     # ... up to this. With the target's velocity from its path (velocity_window_s) predictions
@@ -748,11 +752,18 @@ class Follower:
         where it was last seen and where its velocity takes it by now. A person either walks
         on or stops (to talk, at a door, while someone passes), and a prediction that only
         walks on runs away from one who stopped."""
-        return _to_segment(wx, wy, m.x, m.y, *self._predicted(m, t_ns))
+        d = _to_segment(wx, wy, m.x, m.y, *self._predicted(m, t_ns))
+        if math.hypot(m.vx, m.vy) < self.p.standing_mps:
+            # one who stood may have set off, in any direction
+            d = max(0.0, d - min(self.p.start_max_m, self.p.start_mps * max(0.0, (t_ns - m.seen_ns) / 1e9)))
+        return d
 
     def _dv(self, m: _Memory, t: TrackView, pose: Pose) -> float:
-        """How far a track's velocity is from the target's, walking on or stopped (_off)."""
+        """How far a track's velocity is from the target's, walking on or stopped (_off); from
+        one who stood, any walk is near."""
         vx, vy = _rotate(pose[2], t.vx, t.vy)
+        if math.hypot(m.vx, m.vy) < self.p.standing_mps:
+            return max(0.0, math.hypot(vx, vy) - self.p.max_person_speed_mps)
         return _to_segment(vx, vy, 0.0, 0.0, m.vx, m.vy)
 
     def _moves_as(self, m: _Memory, t: TrackView, pose: Pose) -> bool:
