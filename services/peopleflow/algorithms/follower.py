@@ -110,6 +110,7 @@ class FollowerParams:
     standing_mps: float = 0.3
     start_mps: float = 0.6
     start_max_m: float = 1.0
+    start_max_mps: float = 1.0  # ... and be walking at up to this
     reacquire_gate_m: float = 0.5  # a new track this near the prediction may be the target ...
     reacquire_growth_mps: float = 0.5  # ... the gate growing this much per second hidden ...
     # ... up to this. With the target's velocity from its path (velocity_window_s) predictions
@@ -471,7 +472,7 @@ class Follower:
             if (t_ns - m.clear_ns) / 1e9 < self.p.part_s:
                 return None  # not parted for long enough yet
             m.contested, m.clear_ns = False, None
-            kept = self._kept_apart(m, mine, tracks, pose)
+            kept = self._kept_apart(m, t_ns, mine, tracks, pose)
             m.rivals = {}
             if kept is not None:
                 if kept is not mine:
@@ -520,12 +521,14 @@ class Follower:
         the gait)."""
         return _walking_velocity(self.paths.get(t.id, []), _rotate(pose[2], t.vx, t.vy), self.p)
 
-    def _kept_apart(self, m: _Memory, mine: TrackView, tracks: list[TrackView], pose: Pose) -> TrackView | None:
+    def _kept_apart(self, m: _Memory, t_ns: int, mine: TrackView, tracks: list[TrackView],
+                    pose: Pose) -> TrackView | None:
         """After a contest with someone who had a track of their own, and both tracks still
         there: which one is the target now, by who moves on as who moved before they met (the
         target's velocity and each rival's, taken when the contest began). The target's own
         track when the ids kept to their people; the rival's track when the tracker swapped
-        them; None when motion does not tell (they moved alike, or both tracks fit both)."""
+        them; None when motion does not tell (they moved alike, or both tracks fit both), or
+        the one it tells is not where the target could be, moving as it could (a third person's)."""
         p = self.p
         mv = self._velocity(mine, pose)
         best = None
@@ -544,6 +547,9 @@ class Follower:
                 best = t
             else:
                 return None
+        if best is not None and (self._off(m, t_ns, *_to_world(pose, best.x, best.y)) > p.reacquire_max_gate_m
+                                 or self._dv(m, best, pose) > p.reacquire_dv_mps):
+            return None
         return best
 
     def _first(self, t_ns: int, tracks: list[TrackView], pose: Pose, people: np.ndarray | None) -> TrackView | None:
@@ -763,7 +769,7 @@ class Follower:
         one who stood, any walk is near."""
         vx, vy = _rotate(pose[2], t.vx, t.vy)
         if math.hypot(m.vx, m.vy) < self.p.standing_mps:
-            return max(0.0, math.hypot(vx, vy) - self.p.max_person_speed_mps)
+            return max(0.0, math.hypot(vx, vy) - self.p.start_max_mps)
         return _to_segment(vx, vy, 0.0, 0.0, m.vx, m.vy)
 
     def _moves_as(self, m: _Memory, t: TrackView, pose: Pose) -> bool:
