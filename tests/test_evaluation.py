@@ -115,3 +115,26 @@ def test_bad_beams_value_is_reported_with_file_and_line(tmp_path):
     assert lines == [f"{truth}:3: beams: not a number: 'lots'"]
     assert [o.beams for _, objs in sorted(t.items()) for o in objs] == [12, None, None], \
         "the row is kept (its position is good), its beams unknown"
+
+
+def test_target_csv_is_scored_on_the_person_off_them_and_by_its_switches(tmp_path):
+    """target.csv (range, bearing) against where the person is: on within 0.5 m, on someone
+    else, not held; a change of track id while the person is in view is a switch; a bad
+    line is reported with file and line and the rest is read."""
+    p = tmp_path / "target.csv"
+    p.write_text("t_ms,track_id,range_m,bearing_rad\n"
+                 "0,4,2.0,0.0\n"
+                 "100,4,2.0,0.1\n"
+                 "200,7,3.0,0.0\n"
+                 "300,7,oops,0.0\n")
+    lines = []
+    target = ev.read_target(p, report=lines.append)
+    assert lines == [f"{p}:5: range_m: not a number: 'oops'"]
+    assert target[100][0].id == 4 and target[100][0].y == pytest.approx(2.0 * 0.0998334, abs=1e-6)
+    person = {t: [ev.Obj(1, 2.0, 0.0)] for t in (0.0, 100.0, 200.0, 300.0)}
+    others = {200.0: [ev.Obj(2, 3.1, 0.0)]}
+    s = ev.score_target(person, target, 0.5, others)
+    # 0: on; 100: 0.2 m off, on; 200: on someone else, and a switch 4 -> 7; 300: not held
+    assert (s.labelled, s.held, s.on, s.wrong, s.switches) == (4, 3, 2, 1, 1)
+    person[0.0][0].care = False  # not in view: not counted
+    assert ev.score_target(person, target, 0.5, others).labelled == 3

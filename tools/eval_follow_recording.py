@@ -24,15 +24,13 @@ its track id, and when that track ends the nearest person ahead (+-30 deg, 0.5-4
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import tempfile
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict
 from functools import partial
 from pathlib import Path
-
-import numpy as np
 
 from peopleflow import evaluation as ev
 from peopleflow import jit
@@ -85,57 +83,28 @@ def record(seed: int, duration_s: float, crowd: float, out: Path) -> tuple[Path,
     return site, target_pid["pid"]
 
 
-def baseline_targets(chain: Chain) -> dict[float, tuple[int, float, float]]:
+def baseline_targets(chain: Chain) -> ev.Frames:
     """The issue's reference: the contract's first target kept by id, the nearest person ahead
     when its track ends."""
     p = FollowerParams()
-    frames: dict[float, list] = {}
+    frames: ev.Frames = {}
     for r in chain.tracks:
-        frames.setdefault(float(r.t_ms), []).append((int(r.track_id), float(r.sx), float(r.sy)))
-    out: dict[float, tuple[int, float, float]] = {}
+        frames.setdefault(float(r.t_ms), []).append(ev.Obj(int(r.track_id), float(r.sx), float(r.sy)))
+    out: ev.Frames = {}
     held = None
     for t in sorted(frames):
-        tracks = frames[t]
-        mine = [tr for tr in tracks if tr[0] == held]
+        mine = [o for o in frames[t] if o.id == held]
         if not mine:
-            ahead = [tr for tr in tracks if abs(math.atan2(tr[2], tr[1])) <= p.pick_bearing_rad
-                     and p.pick_min_m <= math.hypot(tr[1], tr[2]) <= p.pick_max_m]
-            mine = sorted(ahead, key=lambda tr: math.hypot(tr[1], tr[2]))[:1]
+            ahead = [o for o in frames[t] if abs(math.atan2(o.y, o.x)) <= p.pick_bearing_rad
+                     and p.pick_min_m <= math.hypot(o.x, o.y) <= p.pick_max_m]
+            mine = sorted(ahead, key=lambda o: math.hypot(o.x, o.y))[:1]
         if mine:
-            held = mine[0][0]
-            out[t] = mine[0]
+            held = mine[0].id
+            out[t] = mine
     return out
 
 
-def follower_targets(folder: Path) -> dict[float, tuple[int, float, float]]:
-    with open(folder / "target.csv", newline="") as f:
-        return {float(r["t_ms"]): (int(r["track_id"]), float(r["range_m"]) * math.cos(float(r["bearing_rad"])),
-                                   float(r["range_m"]) * math.sin(float(r["bearing_rad"])))
-                for r in csv.DictReader(f)}
-
-
-def score(truth: ev.Frames, pid: int, target: dict[float, tuple[int, float, float]]) -> dict:
-    labelled = held = on = wrong = switches = 0
-    last_id = None
-    for t, objs in sorted(truth.items()):
-        me = [o for o in objs if o.id == pid and o.care]
-        if not me:
-            continue
-        labelled += 1
-        tg = target.get(t)
-        if tg is None:
-            continue
-        held += 1
-        d = math.hypot(me[0].x - tg[1], me[0].y - tg[2])
-        on += d <= ON_PERSON_M
-        others = [math.hypot(o.x - tg[1], o.y - tg[2]) for o in objs if o.id != pid]
-        wrong += d > ON_PERSON_M and bool(others) and min(others) <= ON_PERSON_M
-        switches += last_id is not None and tg[0] != last_id
-        last_id = tg[0]
-    return {"labelled": labelled, "held": held, "on": on, "wrong": wrong, "switches": switches}
-
-
-def run_seed(seed: int, duration_s: float, crowd: float, follower: str, root: Path) -> dict:
+def run_seed(seed: int, duration_s: float, crowd: float, follower: str, root: Path) -> tuple[int, ev.TargetScore]:
     """Record one seed, replay it with the follower and score the target."""
     folder = root / f"seed{seed}"
     site_path, pid = record(seed, duration_s, crowd, folder)
@@ -144,12 +113,19 @@ def run_seed(seed: int, duration_s: float, crowd: float, follower: str, root: Pa
     chain.replay(records_of_site(site)).finish()
     if follower == "ours":
         chain.write_csvs(folder / "run")
-        target = follower_targets(folder / "run")
+        target = ev.read_target(folder / "run" / "target.csv")
     else:
         target = baseline_targets(chain)
     truth = ev.read_tracks(folder / "truth" / "tracks.csv")
     ev.mark_visible(truth)
-    return {"seed": seed, **score(truth, pid, target)}
+    person = {t: [o for o in objs if o.id == pid] for t, objs in truth.items()}
+    others = {t: [o for o in objs if o.id != pid] for t, objs in truth.items()}
+    return seed, ev.score_target(person, target, ON_PERSON_M, others)
+
+
+def line(name: object, s: ev.TargetScore) -> str:
+    n = max(s.labelled, 1)
+    return f"{name!s:>4} {s.labelled:8d} {s.held / n:6.3f} {s.on / n:9.3f} {s.wrong / n:8.3f} {s.switches:8d}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -162,27 +138,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keep", type=Path, help="keep the recordings and the runs' files here")
     args = ap.parse_args(argv)
     print(f"{'seed':>4} {'labelled':>8} {'held':>6} {'on person':>9} {'on other':>8} {'switches':>8}")
-    keys = ("labelled", "held", "on", "wrong", "switches")
-    total = dict.fromkeys(keys, 0)
     with tempfile.TemporaryDirectory() as tmp:
         root = args.keep or Path(tmp)
         run = partial(run_seed, duration_s=args.duration, crowd=args.crowd, follower=args.follower, root=root)
         with ProcessPoolExecutor(args.jobs) as pool:
             per_seed = list(pool.map(run, range(args.seeds)))
-        for s in per_seed:
-            for k in keys:
-                total[k] += s[k]
-            n = max(s["labelled"], 1)
-            print(f"{s['seed']:4d} {s['labelled']:8d} {s['held'] / n:6.3f} {s['on'] / n:9.3f} {s['wrong'] / n:8.3f} "
-                  f"{s['switches']:8d}")
+        for seed, s in per_seed:
+            print(line(seed, s))
+        total = sum((s for _, s in per_seed), ev.TargetScore())
         if args.keep:
-            (root / "scores.json").write_text(json.dumps({"total": total, "seeds": per_seed}, indent=2) + "\n")
-    n = max(total["labelled"], 1)
-    on_seed = np.array([s["on"] / max(s["labelled"], 1) for s in per_seed])
-    print(f"{'all':>4} {total['labelled']:8d} {total['held'] / n:6.3f} {total['on'] / n:9.3f} "
-          f"{total['wrong'] / n:8.3f} {total['switches']:8d}")
-    print(f"on person >= 0.99 in {int((on_seed >= 0.99).sum())} of {len(on_seed)} recordings; "
-          f"no switch in {sum(s['switches'] == 0 for s in per_seed)}")
+            (root / "scores.json").write_text(json.dumps(
+                {"total": asdict(total), "seeds": [{"seed": k, **asdict(s)} for k, s in per_seed]}, indent=2) + "\n")
+    print(line("all", total))
+    good = sum(s.on >= 0.99 * s.labelled for _, s in per_seed)
+    print(f"on person >= 0.99 in {good} of {len(per_seed)} recordings; "
+          f"no switch in {sum(s.switches == 0 for _, s in per_seed)}")
     return 0
 
 

@@ -203,6 +203,21 @@ def read_events(path: str | Path, report=None) -> list[EventRec]:
     return out
 
 
+def read_target(path: str | Path, report=None) -> Frames:
+    """target.csv (run --follow) -> {t_ms: [Obj(track_id, x, y)]}, the followed person in the
+    reference sensor's frame (x, y from range and bearing)."""
+    report = report or (lambda line: print(line, file=sys.stderr))
+    frames: Frames = {}
+    need = ("t_ms", "track_id", "range_m", "bearing_rad")
+    for i, d in _rows(path, need, report):
+        vals = [_num(path, i, d, k, report) for k in need]
+        if any(v is None for v in vals):
+            continue
+        t, tid, r, b = vals
+        frames[t] = [Obj(int(tid), r * math.cos(b), r * math.sin(b))]
+    return frames
+
+
 def frames_from_rows(rows: Iterable) -> Frames:
     """Rows with t_ms, track_id, x, y, state (e.g. the simulator's TrackRow) -> Frames."""
     frames: Frames = defaultdict(list)
@@ -374,3 +389,44 @@ def event_scores(
                 uh.add(j)
         res.per_event[k] = (len(ut), len(H) - len(uh), len(T) - len(ut))
     return res
+
+
+# --- following ---
+
+@dataclass
+class TargetScore:
+    """A follower's target (target.csv) against where the person is, frame by frame."""
+
+    labelled: int = 0  # frames with the person in view
+    held: int = 0  # ... with a target held
+    on: int = 0  # ... the target within the threshold of the person
+    wrong: int = 0  # ... the target off the person and within the threshold of someone else
+    switches: int = 0  # changes of the target's track id while the person is in view
+
+    def __add__(self, o: TargetScore) -> TargetScore:
+        return TargetScore(self.labelled + o.labelled, self.held + o.held, self.on + o.on, self.wrong + o.wrong,
+                           self.switches + o.switches)
+
+
+def score_target(person: Frames, target: Frames, threshold: float = 0.5, others: Frames | None = None) -> TargetScore:
+    """Frames are matched by their exact time. `person`: where the followed person is in each
+    labelled frame (several objects: any of them counts, e.g. labels that do not say who is
+    who; don't-care objects do not count); `others`: the people who are not the person."""
+    s = TargetScore()
+    last_id = None
+    for t in sorted(person):
+        me = [o for o in person[t] if o.care]
+        if not me:
+            continue
+        s.labelled += 1
+        held = target.get(t)
+        if not held:
+            continue
+        tg = held[0]
+        s.held += 1
+        on = min(math.hypot(o.x - tg.x, o.y - tg.y) for o in me) <= threshold
+        s.on += on
+        s.wrong += not on and any(math.hypot(o.x - tg.x, o.y - tg.y) <= threshold for o in (others or {}).get(t, []))
+        s.switches += last_id is not None and tg.id != last_id
+        last_id = tg.id
+    return s

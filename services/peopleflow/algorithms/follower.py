@@ -19,9 +19,12 @@ gate that grows slowly with the time hidden), moving as it moved, with the same 
 features when these are given, and only when no other person is nearly as close to the
 prediction. Without a track of its own the target is held by its own detection, the one
 person candidate near the prediction with no one else near (the tracker is slow to start a
-track on legs that score low). After someone passed close, its track is the target again if
-it is where the target should be, or clearly the nearest to that of everyone there. Otherwise
-it holds no one: no target is better than a wrong one.
+track on legs that score low). Where the target should be: between where it was last seen
+and where its walk takes it (it walks on or it stops; one that stood may have set off).
+After someone passed close, who moves on as who moved decides when both had tracks; else its
+track is the target again if it is where the target should be with no one nearer, or clearly
+the nearest to that of everyone there (a track that fails is a suspect, not someone else).
+Otherwise it holds no one: no target is better than a wrong one.
 
 First target: --target ID from the frame it appears in; else the contract's rule (nearest
 within +-30 deg ahead, 0.5-4 m) among the tracks that are people by their motion: a track
@@ -92,8 +95,9 @@ class FollowerParams:
     pick_moved_m: float = 0.15
     pick_steady: float = 0.5
     pick_standing_s: float = 3.0
-    pick_max_speed_mps: float = 2.0  # a track moving faster than this between two frames ...
-    pick_jump_m: float = 0.3  # ... plus this (noise) jumped: the tracker moved its id onto something else
+    # a track that moved further between two frames than max_person_speed_mps plus this (noise)
+    # hopped: the tracker moved its id onto something else
+    pick_jump_m: float = 0.3
     repick: bool = False  # after a target is dropped, pick a new one by the same rule (off: one target per run)
     # control law
     k_v: float = 1.0  # 1/s: speed per metre of range error
@@ -439,7 +443,7 @@ class Follower:
             # (the tracker hands ids about when people hide each other)
             self.target.others -= hopped
         if self.target is None and not self.done:
-            first = self._first(t_ns, tracks, pose, people)
+            first = self._first(t_ns, tracks, pose, people, hopped)
             if first is not None:
                 self.target = self._remember(first, t_ns, pose, set())
                 self.target.others = {t.id for t in tracks if t.id != first.id}
@@ -552,7 +556,8 @@ class Follower:
             return None
         return best
 
-    def _first(self, t_ns: int, tracks: list[TrackView], pose: Pose, people: np.ndarray | None) -> TrackView | None:
+    def _first(self, t_ns: int, tracks: list[TrackView], pose: Pose, people: np.ndarray | None,
+               hopped: set[int]) -> TrackView | None:
         if self.requested is not None:
             return next((t for t in tracks if t.id == self.requested), None)
         p = self.p
@@ -561,13 +566,11 @@ class Follower:
         persons = []
         for t in tracks:
             wx, wy = _to_world(pose, t.x, t.y)
-            seen = self.first_seen.setdefault(t.id, _Seen(t_ns, wx, wy, wx, wy, last_ns=t_ns))
-            step = math.hypot(wx - seen.x, wy - seen.y)
-            if step > p.pick_jump_m + p.pick_max_speed_mps * (t_ns - seen.last_ns) / 1e9:
-                # the tracker moved the id onto something else: its history says nothing of that
+            seen = self.first_seen.get(t.id)
+            if seen is None or t.id in hopped:
+                # new, or the tracker moved the id onto something else: its history says nothing of that
                 seen = self.first_seen[t.id] = _Seen(t_ns, wx, wy, wx, wy, last_ns=t_ns)
-                step = 0.0
-            seen.path += step
+            seen.path += math.hypot(wx - seen.x, wy - seen.y)
             seen.x, seen.y, seen.last_ns = wx, wy, t_ns
             age = (t_ns - seen.t_ns) / 1e9
             net = math.hypot(wx - seen.x0, wy - seen.y0)
@@ -582,7 +585,9 @@ class Follower:
             return None  # someone right beside it: its track may slide onto them; pick once it is clear
         return best
 
-    def _remember(self, t: TrackView, t_ns: int, pose: Pose, others: set[int]) -> _Memory:
+    def _remember(self, t: TrackView, t_ns: int, pose: Pose, others: set[int], on_track: bool = True) -> _Memory:
+        """The target as seen now: on its track `t`, or (on_track=False) at its own detection,
+        when what is known of its tracks (gone or not, rivals, suspects) stays as it was."""
         wx, wy = _to_world(pose, t.x, t.y)
         vx, vy = _rotate(pose[2], t.vx, t.vy)
         old = self.target
@@ -595,6 +600,10 @@ class Follower:
         vx, vy = _walking_velocity(path, (vx, vy), self.p)
         model = old.model if old is not None else TargetModel()
         model.learn(appearance(t))
+        if not on_track:
+            assert old is not None
+            return _Memory(t.id, wx, wy, vx, vy, t_ns, width, others, gone_id=old.gone_id, path=path, model=model,
+                           track_ns=old.track_ns, suspects=old.suspects, rivals=old.rivals)
         suspects = {i: v for i, v in old.suspects.items() if i != t.id} if old is not None else {}
         return _Memory(t.id, wx, wy, vx, vy, t_ns, width, others, path=path, model=model, track_ns=t_ns,
                        suspects=suspects)
@@ -628,10 +637,7 @@ class Follower:
             return None  # someone with a track stands there (the target's old id may be on them)
         vx, vy = _rotate(-pose[2], m.vx, m.vy)
         seen = TrackView(m.id, x, y, vx, vy)
-        kept = self._remember(seen, t_ns, pose, m.others)
-        kept.gone_id, kept.track_ns, kept.model, kept.suspects, kept.rivals = (m.gone_id, m.track_ns, m.model,
-                                                                              m.suspects, m.rivals)
-        self.target = kept
+        self.target = self._remember(seen, t_ns, pose, m.others, on_track=False)
         return seen
 
     def _predicted(self, m: _Memory, t_ns: int) -> tuple[float, float]:
@@ -706,7 +712,7 @@ class Follower:
         d_mine, rivals = self._offs(m, t_ns, mine, tracks, pose, people)
         if rivals and min(rivals) <= d_mine:
             return False
-        if self._nearest_by(m, t_ns, mine, tracks, pose, people, p.verify_margin_m):
+        if self._clearly_nearest(m, mine, d_mine, rivals, pose):
             return True
         hidden = max(0.0, (t_ns - m.seen_ns) / 1e9)
         gate = min(p.reacquire_max_gate_m, p.verify_gate_m + p.verify_growth_mps * hidden)
@@ -727,18 +733,17 @@ class Follower:
             rivals += [off(float(x), float(y)) for x, y in c[~own, :2]]
         return off(mine.x, mine.y), rivals
 
-    def _nearest_by(self, m: _Memory, t_ns: int, mine: TrackView, tracks: list[TrackView], pose: Pose,
-                    people: np.ndarray | None, margin: float) -> bool:
-        """Of those who met, `mine` is clearly the one where the target should be: within
-        reacquire_max_gate_m of that, moving about as it did, and nearer it by `margin` than every
-        other track and person candidate there (at least one, within the gate plus the margin:
-        with no one else about this says nothing, nor does someone far off)."""
+    def _clearly_nearest(self, m: _Memory, mine: TrackView, d_mine: float, rivals: list[float], pose: Pose) -> bool:
+        """Of those who met, `mine` is clearly the one where the target should be (`_offs`: its
+        distance from that, and everyone else's): within reacquire_max_gate_m of it, moving
+        about as the target did, and nearer it by verify_margin_m than every other track and
+        person candidate there (at least one, within the gate plus the margin: with no one else
+        about this says nothing, nor does someone far off)."""
         p = self.p
-        d_mine, rivals = self._offs(m, t_ns, mine, tracks, pose, people)
         if d_mine > p.reacquire_max_gate_m or self._dv(m, mine, pose) > p.reacquire_dv_mps:
             return False
-        met = [d for d in rivals if d <= p.reacquire_max_gate_m + margin]
-        return bool(met) and all(d_mine + margin < d for d in met)
+        met = [d for d in rivals if d <= p.reacquire_max_gate_m + p.verify_margin_m]
+        return bool(met) and all(d_mine + p.verify_margin_m < d for d in met)
 
     def _cleared(self, m: _Memory, t_ns: int, t: TrackView, tracks: list[TrackView], pose: Pose,
                  people: np.ndarray | None) -> bool:
@@ -746,7 +751,7 @@ class Follower:
         of those who met, or has stayed where the target should be (within the re-acquisition
         gate) for suspect_s: one that slid onto someone else leaves the target's path soon."""
         p = self.p
-        if self._nearest_by(m, t_ns, t, tracks, pose, people, p.verify_margin_m):
+        if self._clearly_nearest(m, t, *self._offs(m, t_ns, t, tracks, pose, people), pose):
             return True
         since = m.suspects.get(t.id)
         if since is None:

@@ -20,10 +20,10 @@ driven by a follower. At every scan:
 
 Metrics (`FollowResult`), over the frames while the target is in the scene: fraction of
 time the TRUE distance laser-target is within 2.5 +- 0.5 m (`in_band`), collisions with
-people and obstacles, frames on which the follower's target track was another person
-(its position within 0.75 m of someone else and not of the target, on frames the follower
-follows a track, not while it coasts or searches: `wrong_frames`, `switched` when any), and `lost_s`: time with no target held or its track not on the
-target.
+people and obstacles, frames on which the follower's target was another person (the
+position it reports within 0.75 m of someone else and not of the target, on frames it sees
+its target, on a track or by its detection, not while it coasts or searches: `wrong_frames`,
+`switched` when any), and `lost_s`: time with no target held or the one seen not the target.
 """
 
 from __future__ import annotations
